@@ -1,0 +1,235 @@
+"""The FRF dataset: what a stepped-sine sweep (or a prediction) produces.
+
+Conventions, used everywhere in sinelab:
+
+* A **phasor** ``Z_k`` of channel signal ``s(n)`` at harmonic ``k`` is defined against the
+  excitation phase ``theta(n)`` (the excitation is ``A sin theta(n)``) by
+  ``s(n) = dc + sum_k Im(Z_k exp(j k theta(n)))`` = ``dc + sum_k |Z_k| sin(k theta + arg Z_k)``:
+  ``|Z_k|`` is the peak amplitude in the channel's unit, ``arg Z_k`` its phase lead over
+  the excitation's ``k``-th harmonic. The excitation channel's fundamental is ``A`` (real).
+* **Uncertainty** ``u`` of a complex estimate is the standard uncertainty
+  ``sqrt(E|Z_est - Z|^2)`` (both components together). For circular Gaussian errors,
+  ``|Z_est - Z| <= k u`` with probability ``1 - exp(-k^2)``: ``k = 1.73`` for 95 %.
+* A **response** is a signed ratio of two channels' fundamentals, ``"y/x"`` or ``"-o/u"``;
+  its unit is ``"<num unit>/<den unit>"``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from .errors import ConfigError
+
+#: coverage factor of a 95 % radius for a circular complex Gaussian error
+COVERAGE_95 = float(np.sqrt(np.log(20.0)))
+
+_RATIO = re.compile(r"^\s*([+-]?)\s*([A-Za-z_]\w*)\s*/\s*([A-Za-z_]\w*)\s*$")
+
+
+@dataclass(frozen=True)
+class ResponseSpec:
+    """A named response ``sign * numerator / denominator`` of channel fundamentals.
+
+    Parameters
+    ----------
+    name : str
+        Response name (``"H"``, ``"OL"``).
+    expression : str
+        ``"y/x"`` or ``"-o/u"``: optional sign, channel name, ``/``, channel name.
+    """
+
+    name: str
+    expression: str
+    numerator: str = field(init=False)
+    denominator: str = field(init=False)
+    sign: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        if not self.name.isidentifier():
+            raise ConfigError(f"responses.{self.name}: a response name must be an identifier")
+        m = _RATIO.match(self.expression) if isinstance(self.expression, str) else None
+        if m is None:
+            raise ConfigError(
+                f"responses.{self.name} = {self.expression!r}: must be a ratio of two "
+                'channels such as "y/x" or "-o/u"'
+            )
+        object.__setattr__(self, "sign", -1.0 if m.group(1) == "-" else 1.0)
+        object.__setattr__(self, "numerator", m.group(2))
+        object.__setattr__(self, "denominator", m.group(3))
+
+    def check_channels(self, channels) -> None:
+        names = list(channels)
+        for ch in (self.numerator, self.denominator):
+            if ch not in names:
+                raise ConfigError(
+                    f"responses.{self.name} = {self.expression!r}: channel {ch!r} is not "
+                    f"recorded; channels: {', '.join(names)}"
+                )
+
+    def unit(self, units: Mapping[str, str]) -> str:
+        num, den = units.get(self.numerator, ""), units.get(self.denominator, "")
+        return "1" if num == den else f"{num}/{den}"
+
+    def evaluate(self, z: Mapping[str, np.ndarray], u: Mapping[str, np.ndarray]):
+        """Response and its standard uncertainty from fundamentals ``z`` and their ``u``.
+
+        First-order propagation assuming independent channel errors:
+        ``u_H^2 = |H|^2 (u_num^2/|num|^2 + u_den^2/|den|^2)``.
+        """
+        num, den = np.asarray(z[self.numerator]), np.asarray(z[self.denominator])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h = self.sign * num / den
+            rel = np.sqrt((np.asarray(u[self.numerator]) / np.abs(num)) ** 2
+                          + (np.asarray(u[self.denominator]) / np.abs(den)) ** 2)
+            uh = np.abs(h) * rel
+        return h, uh
+
+
+def parse_responses(table: Mapping[str, Any]) -> tuple[ResponseSpec, ...]:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"[responses] must be a table of NAME = \"a/b\", got {table!r}")
+    return tuple(ResponseSpec(str(k), v) for k, v in table.items())
+
+
+@dataclass(frozen=True, eq=False)
+class FRFPoint:
+    """Everything measured at one frequency point (one row of a sweep).
+
+    Arrays indexed by harmonic have shape ``(harmonics + 1,)``, order 1 first; orders at or
+    above Nyquist are NaN.
+    """
+
+    index: int
+    frequency_hz: float
+    amplitude: float
+    phasor: Mapping[str, np.ndarray]       # channel -> complex (H+1,), channel unit
+    uncertainty: Mapping[str, np.ndarray]  # channel -> float (H+1,), channel unit
+    dc: Mapping[str, float]
+    noise_rms: Mapping[str, float]         # residual (noise + unmodelled harmonics) RMS
+    thd: Mapping[str, float]               # ratio, sqrt(sum_k>=2 |Z_k|^2) / |Z_1|
+    snr_db: Mapping[str, float]            # fundamental RMS over residual RMS, dB
+    response: Mapping[str, complex]
+    response_uncertainty: Mapping[str, float]
+    settled: bool
+    transient: float                       # estimated relative transient error left
+    settle_s: float
+    integration_s: float
+    settle_blocks: int
+    flags: Mapping[str, bool]
+
+
+@dataclass(frozen=True, eq=False)
+class ChannelData:
+    """One channel across a sweep: ``phasor`` and ``uncertainty`` are ``(n, H+1)``."""
+
+    name: str
+    unit: str
+    phasor: np.ndarray
+    uncertainty: np.ndarray
+    dc: np.ndarray
+    noise_rms: np.ndarray
+    thd: np.ndarray
+    snr_db: np.ndarray
+
+    @property
+    def fundamental(self) -> np.ndarray:
+        return self.phasor[:, 0]
+
+
+@dataclass(frozen=True, eq=False)
+class ResponseData:
+    """One response across a sweep: complex ``value`` and standard ``uncertainty``, ``(n,)``."""
+
+    name: str
+    expression: str
+    unit: str
+    value: np.ndarray
+    uncertainty: np.ndarray
+
+    @property
+    def mag_db(self) -> np.ndarray:
+        return 20.0 * np.log10(np.abs(self.value))
+
+    @property
+    def phase_deg(self) -> np.ndarray:
+        """Wrapped phase in degrees, (-180, 180]."""
+        return np.degrees(np.angle(self.value))
+
+    @property
+    def mag_db_uncertainty(self) -> np.ndarray:
+        """Standard uncertainty of the magnitude in dB (one component of ``u``)."""
+        return 20.0 / np.log(10.0) * self.uncertainty / np.sqrt(2.0) / np.abs(self.value)
+
+    @property
+    def phase_deg_uncertainty(self) -> np.ndarray:
+        return np.degrees(self.uncertainty / np.sqrt(2.0) / np.abs(self.value))
+
+
+@dataclass(frozen=True, eq=False)
+class FRFDataset:
+    """A sweep read back from a store (or built by a prediction).
+
+    Attributes
+    ----------
+    name : str
+        Sweep name (group name in the file).
+    status : str
+        ``"complete"`` or ``"partial"``.
+    frequency_hz, amplitude : ndarray, shape (n,)
+    channels : dict of str to ChannelData
+    responses : dict of str to ResponseData
+    diagnostics : dict of str to ndarray, shape (n,)
+        ``settled``, ``transient``, ``settle_s``, ``integration_s``, ``settle_blocks`` and
+        one boolean array per instrument flag.
+    metadata : dict
+        Attributes of the sweep group: config, instrument description, versions, times.
+    """
+
+    name: str
+    status: str
+    frequency_hz: np.ndarray
+    amplitude: np.ndarray
+    harmonics: np.ndarray
+    channels: dict[str, ChannelData]
+    responses: dict[str, ResponseData]
+    diagnostics: dict[str, np.ndarray]
+    metadata: dict[str, Any]
+
+    def __len__(self) -> int:
+        return int(self.frequency_hz.shape[0])
+
+    def response(self, name: str) -> ResponseData:
+        try:
+            return self.responses[name]
+        except KeyError:
+            raise ConfigError(
+                f"response {name!r} is not in sweep {self.name!r}; responses: "
+                + (", ".join(self.responses) or "none")
+            ) from None
+
+    def to_dataframe(self):
+        """One row per point: frequency, amplitude, every response (re, im, dB, deg, u),
+        the diagnostics, and per channel the fundamental magnitude, THD and SNR."""
+        import pandas as pd
+
+        cols: dict[str, Any] = {
+            "frequency_hz": self.frequency_hz,
+            "amplitude": self.amplitude,
+        }
+        for r in self.responses.values():
+            cols[f"{r.name}_re"] = r.value.real
+            cols[f"{r.name}_im"] = r.value.imag
+            cols[f"{r.name}_mag_db"] = r.mag_db
+            cols[f"{r.name}_phase_deg"] = r.phase_deg
+            cols[f"{r.name}_u"] = r.uncertainty
+        for c in self.channels.values():
+            cols[f"{c.name}_abs"] = np.abs(c.fundamental)
+            cols[f"{c.name}_thd"] = c.thd
+            cols[f"{c.name}_snr_db"] = c.snr_db
+        for k, v in self.diagnostics.items():
+            cols[k] = v
+        return pd.DataFrame(cols)

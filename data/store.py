@@ -1,0 +1,414 @@
+"""The HDF5 store of sweeps: a documented, versioned layout readable with plain h5py.
+
+Layout, format version 1 (every quantity carries a ``units`` attribute)::
+
+    /                               format = "sinelab", format_version = 1, created_utc
+    /sweeps/<name>/                 one group per sweep (an up-down run writes two)
+        attrs: kind ("measurement" | "prediction"), status ("partial" | "complete"),
+               direction, points_planned, points_written, sample_rate_hz,
+               excitation_channel, harmonic_orders, software_version, host, started_utc,
+               finished_utc, config_toml, config_json, instrument_json
+        frequency_hz                (n,)        float64   Hz
+        amplitude                   (n,)        float64   unit of the excitation channel
+        channels/<ch>/phasor        (n, H+1)    complex128  order 1 (fundamental) first
+        channels/<ch>/uncertainty   (n, H+1)    float64   standard uncertainty
+        channels/<ch>/dc, noise_rms (n,)        float64   channel unit
+        channels/<ch>/thd           (n,)        float64   ratio
+        channels/<ch>/snr_db        (n,)        float64   dB
+        responses/<r>/value         (n,)        complex128  attrs: expression, units
+        responses/<r>/uncertainty   (n,)        float64
+        diagnostics/settled         (n,)        bool
+        diagnostics/transient       (n,)        float64   relative transient left (estimate)
+        diagnostics/settle_s, integration_s (n,) float64  s
+        diagnostics/settle_blocks   (n,)        int64
+        diagnostics/flags/<flag>    (n,)        bool      instrument events, excess_scatter
+
+Points are appended as they are measured: every dataset grows by one row, then
+``points_written`` is raised and the file flushed. A reader trusts only the first
+``points_written`` rows, so a sweep cut short by Ctrl-C or a crash keeps every completed
+point, and its ``status`` stays ``partial``. Complex values are stored as h5py's native
+compound ``(r, i)`` type, which h5py reads back as complex.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import socket
+from dataclasses import dataclass
+from importlib import metadata as _metadata
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .errors import StoreError
+from .frf import ChannelData, FRFDataset, FRFPoint, ResponseData, ResponseSpec
+
+FORMAT = "sinelab"
+FORMAT_VERSION = 1
+
+
+def software_version() -> str:
+    try:
+        return _metadata.version("sinelab")
+    except _metadata.PackageNotFoundError:  # pragma: no cover - running from a bare checkout
+        return "unknown"
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _h5py():
+    import h5py
+
+    return h5py
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    name: str
+    unit: str
+
+
+@dataclass(frozen=True)
+class SweepLayout:
+    """What a sweep group holds, fixed when it is created.
+
+    Parameters
+    ----------
+    channels : sequence of ChannelInfo
+    responses : sequence of ResponseSpec
+    flags : sequence of str
+        Per-point boolean flags.
+    harmonics : int
+        Orders above the fundamental; arrays have ``harmonics + 1`` columns.
+    excitation_channel, excitation_unit : str
+    """
+
+    channels: tuple[ChannelInfo, ...]
+    responses: tuple[ResponseSpec, ...]
+    flags: tuple[str, ...]
+    harmonics: int
+    excitation_channel: str
+    excitation_unit: str
+
+    @property
+    def units(self) -> dict[str, str]:
+        return {c.name: c.unit for c in self.channels}
+
+
+class Store:
+    """An open sinelab HDF5 file.
+
+    Parameters
+    ----------
+    path : str or Path
+    mode : {"r", "w", "a"}
+        ``"w"`` creates a new file (refusing to overwrite one), ``"a"`` adds sweeps to an
+        existing sinelab file, ``"r"`` reads.
+    """
+
+    def __init__(self, path, mode: str = "r"):
+        h5py = _h5py()
+        self.path = Path(path)
+        if mode not in ("r", "w", "a"):
+            raise StoreError(f"mode = {mode!r}: must be 'r', 'w' or 'a'")
+        if mode in ("r", "a") and not self.path.is_file():
+            raise StoreError(f"{self.path}: no such file")
+        if mode == "w" and self.path.exists():
+            raise StoreError(f"{self.path}: exists; choose another name or remove it first")
+        try:
+            self.file = h5py.File(self.path, {"r": "r", "w": "w-", "a": "r+"}[mode])
+        except OSError as exc:
+            raise StoreError(f"{self.path}: cannot open as HDF5 ({exc})") from None
+        if mode == "w":
+            self.file.attrs["format"] = FORMAT
+            self.file.attrs["format_version"] = FORMAT_VERSION
+            self.file.attrs["created_utc"] = utc_now()
+            self.file.attrs["software_version"] = software_version()
+            self.file.create_group("sweeps")
+            self.file.flush()
+        else:
+            fmt = self.file.attrs.get("format")
+            if fmt != FORMAT or "sweeps" not in self.file:
+                self.file.close()
+                raise StoreError(f"{self.path}: not a sinelab file (no format = 'sinelab')")
+            version = int(self.file.attrs.get("format_version", 0))
+            if version > FORMAT_VERSION:
+                self.file.close()
+                raise StoreError(
+                    f"{self.path}: format_version {version} is newer than this sinelab "
+                    f"reads ({FORMAT_VERSION}); upgrade sinelab"
+                )
+
+    # -- context manager ---------------------------------------------------------------
+    def close(self) -> None:
+        if self.file.id.valid:
+            self.file.close()
+
+    def __enter__(self) -> "Store":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- reading -----------------------------------------------------------------------
+    def names(self) -> list[str]:
+        """Sweep names in creation order."""
+        g = self.file["sweeps"]
+        return sorted(g, key=lambda n: g[n].attrs.get("created_index", 0))
+
+    def read(self, name: str | None = None) -> FRFDataset:
+        """One sweep; ``name`` may be omitted when the file holds exactly one."""
+        names = self.names()
+        if name is None:
+            if len(names) != 1:
+                raise StoreError(
+                    f"{self.path}: holds {len(names)} sweeps ({', '.join(names) or 'none'}); "
+                    "name one"
+                )
+            name = names[0]
+        if name not in names:
+            raise StoreError(
+                f"sweep {name!r} is not in {self.path}; sweeps: {', '.join(names) or 'none'}"
+            )
+        return _read_group(self.file["sweeps"][name], name)
+
+    def read_all(self) -> list[FRFDataset]:
+        return [self.read(n) for n in self.names()]
+
+    def summaries(self) -> list[dict[str, Any]]:
+        """One dict per sweep: name, kind, status, points, frequency range, start time."""
+        out = []
+        for n in self.names():
+            g = self.file["sweeps"][n]
+            k = int(g.attrs["points_written"])
+            f = g["frequency_hz"][:k]
+            out.append({
+                "name": n,
+                "kind": str(g.attrs.get("kind", "measurement")),
+                "status": str(g.attrs["status"]),
+                "direction": str(g.attrs.get("direction", "")),
+                "points": k,
+                "points_planned": int(g.attrs.get("points_planned", k)),
+                "f_min_hz": float(f.min()) if k else float("nan"),
+                "f_max_hz": float(f.max()) if k else float("nan"),
+                "responses": list(g["responses"]) if "responses" in g else [],
+                "unsettled": int(k - np.count_nonzero(g["diagnostics/settled"][:k])),
+                "started_utc": str(g.attrs.get("started_utc", "")),
+            })
+        return out
+
+    # -- writing -----------------------------------------------------------------------
+    def create_sweep(self, name: str, layout: SweepLayout, *, points_planned: int,
+                     attrs: Mapping[str, Any]) -> "SweepWriter":
+        """Create an empty sweep group (status ``partial``) and return its writer."""
+        sweeps = self.file["sweeps"]
+        if name in sweeps:
+            raise StoreError(f"{self.path}: a sweep named {name!r} exists already")
+        g = sweeps.create_group(name)
+        g.attrs["created_index"] = len(sweeps) - 1
+        g.attrs["kind"] = "measurement"
+        g.attrs["status"] = "partial"
+        g.attrs["points_planned"] = int(points_planned)
+        g.attrs["points_written"] = 0
+        g.attrs["excitation_channel"] = layout.excitation_channel
+        g.attrs["harmonic_orders"] = np.arange(1, layout.harmonics + 2)
+        g.attrs["software_version"] = software_version()
+        g.attrs["host"] = socket.gethostname()
+        g.attrs["started_utc"] = utc_now()
+        for k, v in attrs.items():
+            g.attrs[k] = v
+        return SweepWriter(self, g, layout)
+
+
+def _grow(g, name: str, dtype, cols: int | None = None, units: str | None = None):
+    shape = (0,) if cols is None else (0, cols)
+    maxshape = (None,) if cols is None else (None, cols)
+    ds = g.create_dataset(name, shape=shape, maxshape=maxshape, dtype=dtype,
+                          chunks=(256,) if cols is None else (256, cols))
+    if units is not None:
+        ds.attrs["units"] = units
+    return ds
+
+
+class SweepWriter:
+    """Appends points to one sweep group; implements the engine's ``Sink`` for one sweep."""
+
+    def __init__(self, store: Store, group, layout: SweepLayout):
+        self.store = store
+        self.group = group
+        self.layout = layout
+        cols = layout.harmonics + 1
+        self._ds: list[tuple[Any, Any]] = []  # (dataset, getter(point))
+        units = layout.units
+
+        def add(path, dtype, getter, cols=None, unit=None):
+            parent, _, leaf = path.rpartition("/")
+            pg = group.require_group(parent) if parent else group
+            self._ds.append((_grow(pg, leaf, dtype, cols, unit), getter))
+
+        add("frequency_hz", "f8", lambda p: p.frequency_hz, unit="Hz")
+        add("amplitude", "f8", lambda p: p.amplitude, unit=layout.excitation_unit)
+        for ch in layout.channels:
+            c = ch.name
+            base = f"channels/{c}/"
+            add(base + "phasor", "c16", lambda p, c=c: p.phasor[c], cols, ch.unit)
+            add(base + "uncertainty", "f8", lambda p, c=c: p.uncertainty[c], cols, ch.unit)
+            add(base + "dc", "f8", lambda p, c=c: p.dc[c], unit=ch.unit)
+            add(base + "noise_rms", "f8", lambda p, c=c: p.noise_rms[c], unit=ch.unit)
+            add(base + "thd", "f8", lambda p, c=c: p.thd[c], unit="1")
+            add(base + "snr_db", "f8", lambda p, c=c: p.snr_db[c], unit="dB")
+        for r in layout.responses:
+            n = r.name
+            unit = r.unit(units)
+            add(f"responses/{n}/value", "c16", lambda p, n=n: p.response[n], unit=unit)
+            add(f"responses/{n}/uncertainty", "f8", lambda p, n=n: p.response_uncertainty[n],
+                unit=unit)
+            group[f"responses/{n}"].attrs["expression"] = r.expression
+            group[f"responses/{n}"].attrs["units"] = unit
+        add("diagnostics/settled", "?", lambda p: p.settled)
+        add("diagnostics/transient", "f8", lambda p: p.transient, unit="1")
+        add("diagnostics/settle_s", "f8", lambda p: p.settle_s, unit="s")
+        add("diagnostics/integration_s", "f8", lambda p: p.integration_s, unit="s")
+        add("diagnostics/settle_blocks", "i8", lambda p: p.settle_blocks, unit="1")
+        group.require_group("diagnostics/flags")
+        for fl in layout.flags:
+            add(f"diagnostics/flags/{fl}", "?", lambda p, fl=fl: bool(p.flags.get(fl, False)))
+        for ch in layout.channels:
+            group[f"channels/{ch.name}"].attrs["units"] = ch.unit
+        self.n = 0
+        store.file.flush()
+
+    def append(self, point: FRFPoint) -> None:
+        """Write one point, then raise ``points_written`` and flush."""
+        k = self.n
+        for ds, get in self._ds:
+            ds.resize(k + 1, axis=0)
+            ds[k] = get(point)
+        self.n = k + 1
+        self.group.attrs["points_written"] = self.n
+        self.store.file.flush()
+
+    def finish(self, status: str) -> None:
+        self.group.attrs["status"] = status
+        self.group.attrs["finished_utc"] = utc_now()
+        self.store.file.flush()
+
+
+def _read_group(g, name: str) -> FRFDataset:
+    k = int(g.attrs["points_written"])
+
+    def arr(path):
+        return np.asarray(g[path][:k])
+
+    channels = {}
+    for c in g["channels"]:
+        base = f"channels/{c}/"
+        channels[c] = ChannelData(
+            name=c, unit=str(g[f"channels/{c}"].attrs.get("units", "")),
+            phasor=arr(base + "phasor"), uncertainty=arr(base + "uncertainty"),
+            dc=arr(base + "dc"), noise_rms=arr(base + "noise_rms"), thd=arr(base + "thd"),
+            snr_db=arr(base + "snr_db"))
+    responses = {}
+    for r in g["responses"] if "responses" in g else []:
+        rg = g[f"responses/{r}"]
+        responses[r] = ResponseData(
+            name=r, expression=str(rg.attrs.get("expression", "")),
+            unit=str(rg.attrs.get("units", "")), value=arr(f"responses/{r}/value"),
+            uncertainty=arr(f"responses/{r}/uncertainty"))
+    diagnostics = {}
+    for d in g["diagnostics"]:
+        if d == "flags":
+            for fl in g["diagnostics/flags"]:
+                diagnostics[fl] = arr(f"diagnostics/flags/{fl}")
+        else:
+            diagnostics[d] = arr(f"diagnostics/{d}")
+    metadata = {}
+    for key, value in g.attrs.items():
+        if isinstance(value, bytes):
+            value = value.decode()
+        elif isinstance(value, np.ndarray):
+            value = value.tolist()
+        elif isinstance(value, np.generic):
+            value = value.item()
+        metadata[key] = value
+    for key in ("config_json", "instrument_json"):
+        if key in metadata:
+            try:
+                metadata[key[:-5]] = json.loads(metadata[key])
+            except ValueError:
+                pass
+    orders = np.asarray(g.attrs.get("harmonic_orders", np.arange(1, 2)))
+    return FRFDataset(
+        name=name, status=str(g.attrs["status"]), frequency_hz=arr("frequency_hz"),
+        amplitude=arr("amplitude"), harmonics=orders, channels=channels,
+        responses=responses, diagnostics=diagnostics, metadata=metadata)
+
+
+def read_sweep(path, name: str | None = None) -> FRFDataset:
+    """Read one sweep from a sinelab HDF5 file (see :class:`Store`)."""
+    with Store(path, "r") as s:
+        return s.read(name)
+
+
+def read_sweeps(path) -> list[FRFDataset]:
+    """Read every sweep of a sinelab HDF5 file, in the order they were measured."""
+    with Store(path, "r") as s:
+        return s.read_all()
+
+
+def read_dataframe(path, name: str | None = None):
+    """One sweep as a pandas DataFrame (see :meth:`FRFDataset.to_dataframe`)."""
+    return read_sweep(path, name).to_dataframe()
+
+
+class StoreSink:
+    """The engine's sink writing every sweep of a run into one :class:`Store`.
+
+    Parameters
+    ----------
+    store : Store
+        Open for writing.
+    layout : SweepLayout
+    attrs : mapping
+        Attributes for every sweep group (config, instrument description).
+    """
+
+    def __init__(self, store: Store, layout: SweepLayout, attrs: Mapping[str, Any]):
+        self.store = store
+        self.layout = layout
+        self.attrs = dict(attrs)
+        self.writers: dict[str, SweepWriter] = {}
+
+    def begin(self, plan) -> None:
+        attrs = dict(self.attrs, direction=plan.direction, sample_rate_hz=plan.sample_rate_hz)
+        self.writers[plan.name] = self.store.create_sweep(
+            plan.name, self.layout, points_planned=len(plan.points), attrs=attrs)
+
+    def point(self, plan, point: FRFPoint) -> None:
+        self.writers[plan.name].append(point)
+
+    def end(self, plan, status: str) -> None:
+        self.writers[plan.name].finish(status)
+
+
+def check_new_names(path, names: Iterable[str]) -> None:
+    """Refuse, before a run starts, sweep names an existing file already holds."""
+    with Store(path, "r") as s:
+        clash = sorted(set(names) & set(s.names()))
+    if clash:
+        raise StoreError(
+            f"{path}: already holds sweep {clash[0]!r}; give the config another name or "
+            "write to another file"
+        )
+
+
+def remove_file(path) -> None:
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass

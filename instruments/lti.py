@@ -1,0 +1,123 @@
+"""``kind = "sim:lti"``: a continuous transfer function, simulated exactly at the sample rate.
+
+Config keys (in ``[instrument]``):
+
+==================  ==========================================================  =========
+key                 meaning                                                     default
+==================  ==========================================================  =========
+``sample_rate_hz``  sample rate, Hz                                             required
+``numerator``       coefficients of ``s`` in descending powers                  required
+``denominator``     coefficients of ``s`` in descending powers                  required
+``delay_s``         pure delay, s (fractions of a sample are exact too)          0
+``noise_rms``       white Gaussian noise added to the recorded ``y``, in units   0
+``seed``            seed of the noise generator (an integer)                    0
+``input_unit``      unit of ``x``                                               ``"V"``
+``output_unit``     unit of ``y``                                               ``"V"``
+``full_scale``      largest excitation amplitude the simulated output accepts   ``inf``
+==================  ==========================================================  =========
+
+Channels: ``x`` (the excitation, recorded as played) and ``y`` (the response). The
+system is the exact zero-order-hold discretisation of the transfer function
+(:meth:`sinelab.instruments.models.TransferFunction.discretise`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+import numpy as np
+
+from sinelab.data.errors import ConfigError
+from sinelab.data.validate import Section
+
+from .base import Channel, InstrumentBase, Record
+from .models import TransferFunction
+
+
+class LTIInstrument(InstrumentBase):
+    """Streaming simulation of a stable continuous LTI system (see module docstring)."""
+
+    kind = "sim:lti"
+    flag_names = ()
+
+    def __init__(self, tf: TransferFunction, sample_rate_hz: float, *, noise_rms: float = 0.0,
+                 seed: int = 0, input_unit: str = "V", output_unit: str = "V",
+                 full_scale: float = math.inf):
+        if not tf.is_stable():
+            poles = ", ".join(f"{p:.4g}" for p in tf.poles() if p.real >= 0)
+            raise ConfigError(
+                f"instrument.denominator: poles {poles} are not in the open left half-plane; "
+                "sim:lti simulates stable systems only"
+            )
+        self.tf = tf
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.noise_rms = float(noise_rms)
+        self.seed = int(seed)
+        self.model = tf.discretise(self.sample_rate_hz)
+        self.outputs = (Channel("x", input_unit, "excitation", full_scale),)
+        self.channels = (
+            Channel("x", input_unit, "excitation, as played"),
+            Channel("y", output_unit, "response" + (" with output noise" if noise_rms else "")),
+        )
+        self._rng = np.random.default_rng(self.seed)
+        self.reset()
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "LTIInstrument":
+        sec = Section(config, "instrument")
+        sec.string("kind")
+        fs = sec.number("sample_rate_hz", unit="Hz", gt=0)
+        num = sec.numbers("numerator")
+        den = sec.numbers("denominator")
+        delay = sec.number("delay_s", 0.0, unit="s", ge=0)
+        noise = sec.number("noise_rms", 0.0, ge=0)
+        seed = sec.number("seed", 0, integer=True, ge=0)
+        in_unit = sec.string("input_unit", "V")
+        out_unit = sec.string("output_unit", "V")
+        fsc = sec.number("full_scale", math.inf, gt=0)
+        sec.finish()
+        try:
+            tf = TransferFunction(tuple(num), tuple(den), float(delay))
+        except ConfigError as exc:
+            raise ConfigError(f"instrument.{exc}") from None
+        return cls(tf, fs, noise_rms=noise, seed=seed, input_unit=in_unit,
+                   output_unit=out_unit, full_scale=fsc)
+
+    def reset(self) -> None:
+        """Return to rest (zero state, empty delay line) and restart the noise sequence."""
+        m = self.model
+        self._x = np.zeros(m.order)
+        self._history = np.zeros(m.delay_samples + 1)  # u[k-d-1], ..., u[k-1]
+        self._rng = np.random.default_rng(self.seed)
+
+    def run(self, excitation: Mapping[str, np.ndarray]) -> Record:
+        from .simulator import ss_siso_run
+
+        n = self._check_block(excitation)
+        u = np.ascontiguousarray(excitation["x"], dtype=float)
+        m = self.model
+        d = m.delay_samples
+        full = np.concatenate((self._history, u))  # full[j] = u[j - d - 1] relative to block
+        u0 = full[1:1 + n]          # u[k-d]
+        u1 = full[:n]               # u[k-d-1]
+        y = np.empty(n)
+        ss_siso_run(m.phi, m.g0, m.g1, m.c, m.d0, m.d1, self._x, u0, u1, y)
+        self._history = full[-(d + 1):].copy()
+        if self.noise_rms:
+            y += self.noise_rms * self._rng.standard_normal(n)
+        return Record({"x": u.copy(), "y": y})
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "sample_rate_hz": self.sample_rate_hz,
+            "numerator": list(self.tf.numerator),
+            "denominator": list(self.tf.denominator),
+            "delay_s": self.tf.delay_s,
+            "noise_rms": self.noise_rms,
+            "seed": self.seed,
+            "discretisation": "exact zero-order hold, fractional delay by modified z-transform",
+            "channels": [c.as_dict() for c in self.channels],
+            "outputs": [c.as_dict() for c in self.outputs],
+        }

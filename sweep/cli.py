@@ -1,0 +1,289 @@
+"""The ``sweep`` command: a thin shell over the library.
+
+Every command parses its arguments, calls library functions and prints. A
+:class:`~sinelab.data.errors.SinelabError` becomes one line on stderr and exit status 2;
+Ctrl-C during a measurement keeps the completed points (the sweep is marked partial) and
+exits with status 130. Heavy modules (numpy, scipy, numba, h5py, matplotlib) are imported
+inside the commands, so ``sweep --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import click
+
+
+class _Group(click.Group):
+    """Turns sinelab's own errors into a one-line message and exit status 2."""
+
+    def invoke(self, ctx):
+        from sinelab.data.errors import SinelabError
+
+        try:
+            return super().invoke(ctx)
+        except SinelabError as exc:
+            click.echo(f"error: {exc}", err=True)
+            ctx.exit(2)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="sinelab", prog_name="sweep")
+def main() -> None:
+    """sinelab: stepped-sine frequency-response measurement.
+
+    Measure with `sweep run CONFIG.toml -o OUT.h5`, inspect with `sweep show`, `sweep
+    plot` and `sweep export`; `sweep plan` prints a plan without measuring; `sweep demo`
+    runs the whole chain on the built-in simulated system.
+    """
+
+
+def _fmt_s(seconds: float) -> str:
+    seconds = max(0.0, float(seconds))
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h:d}:{m:02d}:{s:02d}" if h else f"{m:d}:{s:02d}"
+
+
+class _Progress:
+    """Point k of n, frequency, ETA; a rewritten line on a terminal, sparse lines otherwise."""
+
+    def __init__(self, plans, quiet: bool = False):
+        self.quiet = quiet
+        self.total = sum(len(p.points) for p in plans)
+        self.est_total = sum(p.point_time_s(q) for p in plans for q in p.points)
+        self.done = 0
+        self.est_done = 0.0
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, plan, point, k, signal_s) -> None:
+        self.done += 1
+        self.est_done += plan.point_time_s(point)
+        if self.quiet:
+            return
+        now = time.perf_counter()
+        elapsed = now - self.t0
+        rate = elapsed / self.est_done if self.est_done > 0 else 0.0
+        eta = (self.est_total - self.est_done) * rate
+        line = (f"{plan.name}: point {k}/{len(plan.points)} ({self.done}/{self.total})  "
+                f"{point.frequency_hz:10.4g} Hz  elapsed {_fmt_s(elapsed)}  ETA {_fmt_s(eta)}")
+        final = self.done == self.total
+        if self.tty:
+            click.echo("\r" + line.ljust(100), nl=final, err=True)
+        elif final or now - self.last >= 2.0 or self.done == 1:
+            click.echo(line, err=True)
+            self.last = now
+
+
+def _measure(cfg, output, *, append=False, force=False, quiet=False):
+    from sinelab.data.errors import SinelabError
+    from sinelab.data.store import Store
+
+    from .measure import run_config
+
+    plans = cfg.plans()
+    progress = _Progress(plans, quiet)
+    try:
+        stats = run_config(cfg, output, append=append, overwrite=force, progress=progress)
+    except KeyboardInterrupt:
+        kept = ""
+        try:
+            with Store(output, "r") as s:
+                kept = ", ".join(f"{d['name']}: {d['points']} points ({d['status']})"
+                                 for d in s.summaries())
+        except SinelabError:
+            pass
+        click.echo(f"\ninterrupted: kept {kept or 'nothing'} in {output}", err=True)
+        sys.exit(130)
+    return stats
+
+
+def _summary_line(d: dict) -> str:
+    flagged = f", {d['unsettled']} unsettled" if d["unsettled"] else ""
+    return (f"{d['name']:<24} {d['kind']:<11} {d['status']:<8} {d['points']:>4}/"
+            f"{d['points_planned']:<4} points  {d['f_min_hz']:.4g}..{d['f_max_hz']:.4g} Hz  "
+            f"responses: {', '.join(d['responses']) or '-'}{flagged}  {d['started_utc']}")
+
+
+@main.command()
+@click.argument("config")
+@click.option("-o", "--output", required=True, help="HDF5 file to write (.h5).")
+@click.option("--append", is_flag=True, help="Add the sweeps to an existing sinelab file.")
+@click.option("--force", is_flag=True, help="Replace an existing output file.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress output.")
+def run(config, output, append, force, quiet):
+    """Measure the sweep(s) of CONFIG (TOML) into OUTPUT (HDF5)."""
+    from .config import load_config
+
+    if append and force:
+        raise click.UsageError("--append and --force exclude each other")
+    cfg = load_config(config)
+    stats = _measure(cfg, output, append=append, force=force, quiet=quiet)
+    click.echo(f"wrote {', '.join(stats.sweeps)} to {output}: {stats.points} points, "
+               f"{stats.unsettled} unsettled, {_fmt_s(stats.signal_s)} of excitation in "
+               f"{_fmt_s(stats.wall_s)}")
+
+
+@main.command()
+@click.argument("config")
+@click.option("--points/--no-points", default=True, help="List every point (default) or totals only.")
+def plan(config, points):
+    """Print the plan of CONFIG and its estimated measurement time, without measuring."""
+    from .config import load_config
+
+    cfg = load_config(config)
+    plans = cfg.plans()
+    click.echo(f"{cfg.name}: {cfg.instrument.get('kind')} at {cfg.sample_rate_hz:g} Hz, "
+               f"excitation {cfg.excitation_channel!r}, settling {cfg.settling.mode} "
+               f"(tolerance {cfg.settling.tolerance:g}), {cfg.integration.harmonics} harmonics")
+    total_lo = total_hi = 0.0
+    for p in plans:
+        lo, hi = p.estimate_s()
+        total_lo += lo
+        total_hi += hi
+        click.echo(f"sweep {p.name} ({p.direction}): {len(p.points)} points")
+        if points:
+            click.echo(f"  {'#':>4} {'frequency_hz':>13} {'amplitude':>11} {'periods/blk':>11} "
+                       f"{'samples/blk':>11} {'settle blk':>12} {'int blk':>7} {'time_s':>17}")
+            for q in p.points:
+                settle = (f"{q.settle_blocks_min}" if q.settle_blocks_min == q.settle_blocks_max
+                          else f"{q.settle_blocks_min}-{q.settle_blocks_max}")
+                t_lo, t_hi = p.point_time_s(q, "min"), p.point_time_s(q, "max")
+                t = f"{t_lo:.4g}" if t_lo == t_hi else f"{t_lo:.4g}-{t_hi:.4g}"
+                click.echo(f"  {q.index + 1:>4} {q.frequency_hz:>13.6g} {q.amplitude:>11.4g} "
+                           f"{q.periods_per_block:>11} {q.block_samples:>11} {settle:>12} "
+                           f"{q.integration_blocks:>7} {t:>17}")
+    if abs(total_hi - total_lo) < 1e-12:
+        click.echo(f"estimated measurement time: {_fmt_s(total_lo)} (excitation time)")
+    else:
+        click.echo(f"estimated measurement time: {_fmt_s(total_lo)} to {_fmt_s(total_hi)} "
+                   "(excitation time; adaptive settling decides)")
+
+
+@main.command()
+@click.argument("file")
+def show(file):
+    """List the sweeps in FILE with a one-line summary each."""
+    from sinelab.data.store import Store
+
+    with Store(file, "r") as s:
+        rows = s.summaries()
+    if not rows:
+        click.echo(f"{file}: no sweeps")
+    for d in rows:
+        click.echo(_summary_line(d))
+
+
+@main.command()
+@click.argument("file")
+@click.option("--sweep", "sweep_name", default=None, help="Sweep to export (needed when the file holds several).")
+@click.option("-o", "--output", required=True, help="CSV file to write.")
+@click.option("--uncertainty", is_flag=True, help="Add R_u, R_mag_db_u and R_phase_deg_u columns.")
+def export(file, sweep_name, output, uncertainty):
+    """Export one sweep's responses to CSV: frequency_hz, R_re, R_im, R_mag_db, R_phase_deg."""
+    from sinelab.data.store import read_sweep
+
+    ds = read_sweep(file, sweep_name)
+    import pandas as pd
+
+    cols = {"frequency_hz": ds.frequency_hz}
+    for r in ds.responses.values():
+        cols[f"{r.name}_re"] = r.value.real
+        cols[f"{r.name}_im"] = r.value.imag
+        cols[f"{r.name}_mag_db"] = r.mag_db
+        cols[f"{r.name}_phase_deg"] = r.phase_deg
+        if uncertainty:
+            cols[f"{r.name}_u"] = r.uncertainty
+            cols[f"{r.name}_mag_db_u"] = r.mag_db_uncertainty
+            cols[f"{r.name}_phase_deg_u"] = r.phase_deg_uncertainty
+    _write_atomic(output, lambda path: pd.DataFrame(cols).to_csv(path, index=False,
+                                                                 float_format="%.10g"))
+    click.echo(f"wrote {len(ds)} points of {ds.name} to {output}")
+
+
+def _write_atomic(output, write) -> None:
+    """Write via a temporary file in the same folder, so no half-written file remains."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    out = Path(output)
+    if not out.parent.is_dir():
+        from sinelab.data.errors import ConfigError
+
+        raise ConfigError(f"--output {output}: folder {out.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=out.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+@main.command()
+@click.argument("file")
+@click.option("--sweep", "sweeps", multiple=True, help="Sweep(s) to plot (default: all).")
+@click.option("--response", "responses", multiple=True, help="Response(s) to plot (default: all).")
+@click.option("-o", "--output", required=True, help="Image file (.png, .svg, .pdf).")
+def plot(file, sweeps, responses, output):
+    """Bode plot (magnitude and phase) of the responses in FILE."""
+    from sinelab.data.store import Store
+    from sinelab.identify.plots import save_bode
+
+    with Store(file, "r") as s:
+        names = list(sweeps) or s.names()
+        datasets = [s.read(n) for n in names]
+    n = save_bode(datasets, output, responses=list(responses) or None, write=_write_atomic)
+    click.echo(f"wrote {output}: {n} curves")
+
+
+@main.command()
+@click.option("-o", "--output-dir", default="sinelab-demo", show_default=True,
+              help="Folder for demo.h5 and demo-bode.png.")
+def demo(output_dir):
+    """Measure the built-in simulated system and plot it: the whole chain in one command."""
+    from pathlib import Path
+
+    from sinelab.data import shipped_path
+    from sinelab.data.store import read_sweep
+    from sinelab.identify.plots import save_bode
+
+    from .config import load_config
+
+    path = shipped_path("examples/demo.toml")
+    cfg = load_config(path)
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    h5 = out / "demo.h5"
+    click.echo(f"measuring {cfg.name}: {cfg.description}")
+    stats = _measure(cfg, h5, force=True)
+    ds = read_sweep(h5)
+    png = out / "demo-bode.png"
+    save_bode([ds], png, write=_write_atomic)
+    from sinelab.instruments.models import TransferFunction
+
+    inst = cfg.instrument
+    truth = TransferFunction(tuple(inst["numerator"]), tuple(inst["denominator"]),
+                             float(inst.get("delay_s", 0.0))).discretise(cfg.sample_rate_hz)
+    import numpy as np
+
+    h = ds.response("H").value
+    ref = truth.freqresp(ds.frequency_hz)
+    err_db = np.max(np.abs(20 * np.log10(np.abs(h / ref))))
+    err_deg = np.max(np.abs(np.degrees(np.angle(h / ref))))
+    click.echo(f"wrote {h5} ({stats.points} points, {stats.unsettled} unsettled) and {png}")
+    click.echo(f"largest deviation from the exact response: {err_db:.2g} dB, {err_deg:.2g} deg "
+               f"(noise_rms = {inst.get('noise_rms', 0)})")
+    click.echo(f"next: sweep show {h5}; sweep export {h5} -o demo.csv; sweep plan {path}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

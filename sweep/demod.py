@@ -1,0 +1,206 @@
+"""Demodulation of blocks: fundamental, harmonics, DC and residual noise.
+
+A block holds ``N`` samples, close to a whole number of periods of the excitation
+frequency ``f``. The channel signal is fitted by least squares with a constant and the
+sines and cosines of the orders ``k = 1..H`` below Nyquist,
+
+    s(n) ≈ dc + sum_k (a_k sin k theta(n) + b_k cos k theta(n)),
+
+which is exact for any block length (no leakage, unlike a plain correlation over a
+non-integer number of periods). With the excitation ``A sin theta(n)``, the phasor of order
+``k`` (convention of :mod:`sinelab.data.frf`) is ``Z_k = a_k + j b_k``.
+
+The fit's Gram matrix depends only on ``f``, ``fs``, ``N`` and ``H``: it is inverted once
+per point. A block that starts at excitation phase ``phi`` is fitted in the local phase
+``theta_local = 2 pi f n / fs`` and rotated, ``Z_k = Z_k,local exp(-j k phi)``. The
+residual energy follows from the normal equations, ``sum s^2 - c . w``, without
+reconstructing the signal. White noise of RMS ``sigma`` gives ``Z_k`` the standard
+uncertainty ``sigma sqrt(Ginv_aa + Ginv_bb)`` (≈ ``2 sigma / sqrt(N)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class BlockEstimate:
+    """Estimates from one block, for ``C`` channels and ``H`` orders.
+
+    Attributes
+    ----------
+    z : ndarray, complex, shape (C, H)
+        Phasors against the excitation phase, channel units.
+    dc : ndarray, shape (C,)
+        Fitted constant.
+    residual_ss : ndarray, shape (C,)
+        Residual sum of squares (unit squared).
+    dof : int
+        Degrees of freedom of the residual, ``N - 1 - 2H``.
+    unit_u : ndarray, shape (H,)
+        Standard uncertainty of each order's phasor per unit residual RMS.
+    """
+
+    z: np.ndarray
+    dc: np.ndarray
+    residual_ss: np.ndarray
+    dof: int
+    unit_u: np.ndarray
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Residual RMS per channel (unit); NaN when the block has no spare samples."""
+        if self.dof <= 0:
+            return np.full(self.dc.shape, np.nan)
+        return np.sqrt(self.residual_ss / self.dof)
+
+    @property
+    def u(self) -> np.ndarray:
+        """Standard uncertainty of the fundamental from the residual, shape (C,)."""
+        return self.sigma * self.unit_u[0]
+
+
+class Demodulator:
+    """Least-squares demodulator of one point's blocks.
+
+    Parameters
+    ----------
+    frequency_hz : float
+        Excitation frequency, Hz.
+    sample_rate_hz : float
+    block_samples : int
+        Samples per block ``N``.
+    harmonics : int
+        Orders fitted, ``H >= 1`` (all must lie below Nyquist).
+    """
+
+    def __init__(self, frequency_hz: float, sample_rate_hz: float, block_samples: int,
+                 harmonics: int):
+        self.h = int(harmonics)
+        self.n = int(block_samples)
+        n = np.arange(self.n)
+        omega = 2.0 * np.pi * frequency_hz / sample_rate_hz
+        k = np.arange(1, self.h + 1)[:, None]
+        theta = omega * n
+        self.basis = np.vstack((np.ones((1, self.n)), np.sin(k * theta), np.cos(k * theta)))
+        gram = self.basis @ self.basis.T
+        self.ginv = np.linalg.inv(gram)
+        d = np.diag(self.ginv)
+        self.unit_u = np.sqrt(d[1:self.h + 1] + d[self.h + 1:])
+        #: excitation phase advance over one block, rad
+        self.step = omega * self.n
+        self._orders = np.arange(1, self.h + 1)
+
+    @property
+    def sin1(self) -> np.ndarray:
+        return self.basis[1]
+
+    @property
+    def cos1(self) -> np.ndarray:
+        return self.basis[self.h + 1]
+
+    def excitation(self, amplitude: float, phase: float) -> np.ndarray:
+        """``amplitude * sin(phase + theta_local)`` over one block."""
+        return amplitude * (np.cos(phase) * self.sin1 + np.sin(phase) * self.cos1)
+
+    def block(self, data: np.ndarray, phase: float) -> BlockEstimate:
+        """Fit one block.
+
+        Parameters
+        ----------
+        data : ndarray, shape (C, N)
+            Samples of every channel, channel units.
+        phase : float
+            Excitation phase at the block's first sample, rad.
+        """
+        w = data @ self.basis.T                   # (C, 1 + 2H)
+        coef = w @ self.ginv                      # Gram matrix is symmetric
+        h = self.h
+        z = (coef[:, 1:h + 1] + 1j * coef[:, h + 1:]) * np.exp(-1j * self._orders * phase)
+        ss = np.einsum("ij,ij->i", data, data) - np.einsum("ij,ij->i", coef, w)
+        return BlockEstimate(z=z, dc=coef[:, 0], residual_ss=np.maximum(ss, 0.0),
+                             dof=self.n - 1 - 2 * h, unit_u=self.unit_u)
+
+
+@dataclass(frozen=True, eq=False)
+class PointEstimate:
+    """Combination of the integration blocks of one point.
+
+    Attributes
+    ----------
+    z : ndarray, complex, shape (C, H)
+        Mean phasors over the blocks.
+    u : ndarray, shape (C, H)
+        Standard uncertainty: the residual-noise value, or the block scatter when the
+        scatter is significantly larger than the noise explains (then ``excess`` is set).
+    u_noise, u_scatter : ndarray, shape (C, H)
+    dc, sigma : ndarray, shape (C,)
+        Mean and residual RMS.
+    excess : ndarray of bool, shape (C,)
+        Block scatter of the fundamental larger than the residual noise explains (99.9 %).
+    """
+
+    z: np.ndarray
+    u: np.ndarray
+    u_noise: np.ndarray
+    u_scatter: np.ndarray
+    dc: np.ndarray
+    sigma: np.ndarray
+    excess: np.ndarray
+
+    @property
+    def thd(self) -> np.ndarray:
+        """sqrt(sum_{k>=2} |Z_k|^2) / |Z_1| per channel; NaN without harmonics."""
+        if self.z.shape[1] < 2:
+            return np.full(self.z.shape[0], np.nan)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.sqrt(np.sum(np.abs(self.z[:, 1:]) ** 2, axis=1)) / np.abs(self.z[:, 0])
+
+    @property
+    def snr_db(self) -> np.ndarray:
+        """Fundamental RMS over residual RMS, dB (inf for a noise-free channel)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return 20.0 * np.log10(np.abs(self.z[:, 0]) / np.sqrt(2.0) / self.sigma)
+
+
+_CHI2_CACHE: dict[int, float] = {}
+
+
+def _chi2_999(dof: int) -> float:
+    if dof not in _CHI2_CACHE:
+        from scipy.stats import chi2
+
+        _CHI2_CACHE[dof] = float(chi2.ppf(0.999, dof))
+    return _CHI2_CACHE[dof]
+
+
+def combine(blocks: list[BlockEstimate]) -> PointEstimate:
+    """Mean of equal-length block estimates, with uncertainty from residual and scatter."""
+    b = len(blocks)
+    z_all = np.stack([e.z for e in blocks])             # (B, C, H)
+    z = z_all.mean(axis=0)
+    dc = np.mean([e.dc for e in blocks], axis=0)
+    dof = sum(e.dof for e in blocks)
+    if dof > 0:
+        sigma = np.sqrt(np.sum([e.residual_ss for e in blocks], axis=0) / dof)
+    else:
+        sigma = np.full(dc.shape, np.nan)
+    u_noise = sigma[:, None] * blocks[0].unit_u[None, :] / np.sqrt(b)
+    if b >= 2:
+        dev = np.abs(z_all - z) ** 2
+        u_scatter = np.sqrt(dev.sum(axis=0) / (b * (b - 1)))
+        # for white noise, 2 sum_b |dz_b|^2 / u_block^2 ~ chi2(2 (B - 1)), u_block^2 = B u^2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = 2.0 * dev[:, :, 0].sum(axis=0) / (u_noise[:, 0] ** 2 * b)
+        excess = (q > _chi2_999(2 * (b - 1))) | ~np.isfinite(u_noise[:, 0])
+        # scatter at round-off level is not a finding
+        excess &= u_scatter[:, 0] > 1e-10 * np.abs(z[:, 0])
+    else:
+        u_scatter = np.full(z.shape, np.nan)
+        excess = np.zeros(z.shape[0], dtype=bool)
+    u = np.where(excess[:, None] | ~np.isfinite(u_noise), u_scatter, u_noise)
+    u = np.where(np.isfinite(u), u, np.inf)
+    return PointEstimate(z=z, u=u, u_noise=u_noise, u_scatter=u_scatter, dc=dc,
+                         sigma=sigma, excess=excess)

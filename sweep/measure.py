@@ -1,0 +1,79 @@
+"""Run a sweep config into an HDF5 file: the library function behind ``sweep run``.
+
+Everything that can be refused is refused before the output file is touched: the config,
+the instrument's keys (by opening it), the plan against the instrument's limits, and
+sweep names that the file already holds.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from sinelab.data.errors import StoreError
+from sinelab.data.store import ChannelInfo, Store, StoreSink, SweepLayout, check_new_names
+from sinelab.instruments import open_instrument
+
+from .config import SweepConfig
+from .scheduler import Engine, ProgressFn, RunStats, check_plans
+
+#: flags the engine adds to the instrument's own
+ENGINE_FLAGS = ("excess_scatter",)
+
+
+def layout_for(instrument, cfg: SweepConfig) -> SweepLayout:
+    out = next(o for o in instrument.outputs if o.name == cfg.excitation_channel)
+    return SweepLayout(
+        channels=tuple(ChannelInfo(c.name, c.unit) for c in instrument.channels),
+        responses=cfg.responses,
+        flags=tuple(instrument.flag_names) + ENGINE_FLAGS,
+        harmonics=cfg.integration.harmonics,
+        excitation_channel=cfg.excitation_channel,
+        excitation_unit=out.unit)
+
+
+def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: bool = False,
+               progress: ProgressFn | None = None) -> RunStats:
+    """Measure every sweep of ``cfg`` and write it to ``output``.
+
+    Parameters
+    ----------
+    cfg : SweepConfig
+    output : path
+        HDF5 file. A new file is created unless ``append`` (add the sweeps to an existing
+        sinelab file) or ``overwrite`` (replace an existing file, once everything else has
+        been validated).
+    progress : callable, optional
+        Called after every point (see :data:`sinelab.sweep.scheduler.ProgressFn`).
+
+    Returns
+    -------
+    RunStats
+        Timing of the run. On Ctrl-C or an error the exception propagates; the completed
+        points are in the file and the interrupted sweep is marked ``partial``.
+    """
+    output = Path(output)
+    plans = cfg.plans()
+    with open_instrument(cfg.instrument) as inst:
+        check_plans(inst, plans, cfg.responses)
+        layout = layout_for(inst, cfg)
+        if output.exists() and not (append or overwrite):
+            raise StoreError(f"{output}: exists; use --append to add sweeps or --force to replace it")
+        if append and output.exists():
+            check_new_names(output, [p.name for p in plans])
+            mode = "a"
+        else:
+            if output.exists():
+                output.unlink()
+            mode = "w"
+        attrs: dict[str, Any] = {
+            "config_toml": cfg.source,
+            "config_json": cfg.to_json(),
+            "instrument_json": json.dumps(inst.describe(), default=str),
+            "description": cfg.description,
+            "config_path": str(cfg.path) if cfg.path else "",
+        }
+        with Store(output, mode) as store:
+            sink = StoreSink(store, layout, attrs)
+            return Engine(inst, cfg.responses, progress).run(plans, sink)

@@ -1,0 +1,244 @@
+"""The stepped-sine engine: executes plans on a running instrument.
+
+Per sweep: a raised-cosine amplitude ramp-in before the first point, then per point a
+settling stage and an integration stage in blocks of whole periods (see
+:mod:`sinelab.sweep.plan`), and a ramp to zero after the last point of the last sweep
+(also after an interruption, so hardware is never left driven). The excitation is
+``A sin theta(n)`` with one phase accumulator for the whole run, so the phase is
+continuous when the frequency steps. Each block is demodulated as it arrives and dropped:
+memory does not grow with the record length.
+
+Every point carries a steady-state check (:func:`sinelab.sweep.steady.integration_check`),
+whatever the settling mode; points that fail it are flagged ``settled = False``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+
+from sinelab.data.errors import ConfigError
+from sinelab.data.frf import FRFPoint, ResponseSpec
+from sinelab.instruments.base import Instrument
+
+from . import steady
+from .demod import Demodulator, combine
+from .plan import PointPlan, SweepPlan, ramp_blocks_for
+
+
+class Sink(Protocol):
+    """Receives the results as they are measured (the HDF5 writer is one)."""
+
+    def begin(self, plan: SweepPlan) -> None: ...
+
+    def point(self, plan: SweepPlan, point: FRFPoint) -> None: ...
+
+    def end(self, plan: SweepPlan, status: str) -> None: ...
+
+
+@dataclass
+class RunStats:
+    """Where the time went: wall clock, inside the instrument, and signal (excitation) time."""
+
+    wall_s: float = 0.0
+    instrument_s: float = 0.0
+    signal_s: float = 0.0
+    blocks: int = 0
+    points: int = 0
+    unsettled: int = 0
+    sweeps: list[str] = field(default_factory=list)
+
+    @property
+    def overhead_s(self) -> float:
+        return self.wall_s - self.instrument_s
+
+
+#: progress(plan, point, points_done_in_plan, signal_s_done) after each point
+ProgressFn = Callable[[SweepPlan, PointPlan, int, float], None]
+
+
+def check_plans(instrument: Instrument, plans: Sequence[SweepPlan],
+                responses: Sequence[ResponseSpec]) -> None:
+    """Refuse, before anything is played, what the instrument cannot do."""
+    names = [c.name for c in instrument.channels]
+    for plan in plans:
+        if abs(plan.sample_rate_hz - instrument.sample_rate_hz) > 1e-9 * plan.sample_rate_hz:
+            raise ConfigError(
+                f"plan sample rate {plan.sample_rate_hz:g} Hz differs from the instrument's "
+                f"{instrument.sample_rate_hz:g} Hz"
+            )
+        out = next((o for o in instrument.outputs if o.name == plan.excitation_channel), None)
+        if out is None:
+            raise ConfigError(
+                f"excitation.channel = {plan.excitation_channel!r}: {instrument.kind} can drive "
+                + ", ".join(repr(o.name) for o in instrument.outputs)
+            )
+        amp = max(p.amplitude for p in plan.points)
+        if amp > out.full_scale:
+            raise ConfigError(
+                f"excitation.amplitude = {amp:g} {out.unit}: exceeds the full scale "
+                f"{out.full_scale:g} {out.unit} of output {out.name!r}"
+            )
+    for r in responses:
+        r.check_channels(names)
+
+
+class Engine:
+    """Runs plans on one instrument, keeping the excitation phase between them.
+
+    Parameters
+    ----------
+    instrument : Instrument
+        An open instrument; its state carries over between sweeps.
+    responses : sequence of ResponseSpec
+    progress : callable, optional
+        See :data:`ProgressFn`.
+    """
+
+    def __init__(self, instrument: Instrument, responses: Sequence[ResponseSpec] = (),
+                 progress: ProgressFn | None = None):
+        self.instrument = instrument
+        self.responses = tuple(responses)
+        self.progress = progress
+        self.channels = tuple(c.name for c in instrument.channels)
+        self.flag_names = tuple(instrument.flag_names)
+        self.theta = 0.0
+        self.stats = RunStats()
+
+    # -- instrument access -------------------------------------------------------------
+    def _play(self, output: str, block: np.ndarray):
+        t0 = time.perf_counter()
+        rec = self.instrument.run({output: block})
+        self.stats.instrument_s += time.perf_counter() - t0
+        self.stats.blocks += 1
+        self.stats.signal_s += block.shape[0] / self.instrument.sample_rate_hz
+        return rec
+
+    def _ramp(self, plan: SweepPlan, p: PointPlan, rising: bool) -> None:
+        blocks = ramp_blocks_for(plan.ramp, p)
+        if blocks == 0:
+            return
+        dem = Demodulator(p.frequency_hz, self.instrument.sample_rate_hz, p.block_samples, 1)
+        n = p.block_samples
+        x = np.arange(blocks * n) / (blocks * n)
+        env = 0.5 - 0.5 * np.cos(np.pi * x)
+        if not rising:
+            env = env[::-1]
+        for j in range(blocks):
+            exc = dem.excitation(p.amplitude, self.theta) * env[j * n:(j + 1) * n]
+            self._play(plan.excitation_channel, exc)
+            self.theta = (self.theta + dem.step) % (2.0 * np.pi)
+
+    # -- one point -----------------------------------------------------------------------
+    def measure_point(self, plan: SweepPlan, p: PointPlan) -> FRFPoint:
+        """Settle and integrate one point; return everything measured there.
+
+        Fixed settling plays ``settle_blocks_min`` blocks, then the integration. Adaptive
+        settling keeps playing blocks; after each, the last ``integration_blocks`` are the
+        candidate integration, and it stops as soon as the steady-state check passes (or
+        the longest settling is used up). Either way the check's verdict is recorded.
+        """
+        fs = self.instrument.sample_rate_hz
+        dem = Demodulator(p.frequency_hz, fs, p.block_samples, p.harmonics_valid)
+        flags = dict.fromkeys(self.flag_names, False)
+        history: list[np.ndarray] = []
+        ests = []
+        tol = plan.settling.tolerance
+        nb = p.integration_blocks
+        first_check = p.settle_blocks_min + nb
+        last = (p.settle_blocks_max if plan.settling.mode == "adaptive"
+                else p.settle_blocks_min) + nb
+        while True:
+            phase = self.theta
+            rec = self._play(plan.excitation_channel, dem.excitation(p.amplitude, phase))
+            self.theta = (phase + dem.step) % (2.0 * np.pi)
+            for k, v in rec.flags.items():
+                if v:
+                    flags[k] = True
+            est = dem.block(np.vstack([rec.data[c] for c in self.channels]), phase)
+            history.append(est.z[:, 0])
+            ests.append(est)
+            del ests[:-nb]
+            m = len(history)
+            if m < first_check:
+                continue
+            u_res = np.median([e.u for e in ests], axis=0)
+            # the first block of a point also holds the non-modal part of the step
+            # (delay lines, feedthrough): leave it out of the transient fit
+            settled, transient = steady.check(np.array(history[1:]), nb, u_res, tol)
+            if settled or m >= last:
+                break
+        settle = len(history) - nb
+        pe = combine(ests)
+
+        n_orders = plan.integration.harmonics + 1
+        pad = n_orders - p.harmonics_valid
+
+        def padded(a, fill):
+            return np.concatenate((a, np.full(pad, fill, dtype=a.dtype)))
+
+        phasor = {c: padded(pe.z[i], np.nan + 0j) for i, c in enumerate(self.channels)}
+        unc = {c: padded(pe.u[i], np.nan) for i, c in enumerate(self.channels)}
+        z1 = {c: pe.z[i, 0] for i, c in enumerate(self.channels)}
+        u1 = {c: pe.u[i, 0] for i, c in enumerate(self.channels)}
+        resp, resp_u = {}, {}
+        for r in self.responses:
+            resp[r.name], resp_u[r.name] = r.evaluate(z1, u1)
+        thd, snr = pe.thd, pe.snr_db
+        flags["excess_scatter"] = bool(np.any(pe.excess))
+        return FRFPoint(
+            index=p.index, frequency_hz=p.frequency_hz, amplitude=p.amplitude, phasor=phasor,
+            uncertainty=unc,
+            dc={c: float(pe.dc[i]) for i, c in enumerate(self.channels)},
+            noise_rms={c: float(pe.sigma[i]) for i, c in enumerate(self.channels)},
+            thd={c: float(thd[i]) for i, c in enumerate(self.channels)},
+            snr_db={c: float(snr[i]) for i, c in enumerate(self.channels)},
+            response={k: complex(v) for k, v in resp.items()},
+            response_uncertainty={k: float(v) for k, v in resp_u.items()},
+            settled=settled, transient=transient,
+            settle_s=settle * p.block_samples / fs,
+            integration_s=p.integration_blocks * p.block_samples / fs,
+            settle_blocks=settle, flags=flags)
+
+    # -- whole runs ----------------------------------------------------------------------
+    def run(self, plans: Sequence[SweepPlan], sink: Sink) -> RunStats:
+        """Measure every plan in order on the running instrument, feeding ``sink``.
+
+        The first plan's first point is preceded by the ramp-in, the last plan's last point
+        followed by the ramp-out. On any exception (Ctrl-C included) the current sweep is
+        ended with status ``"partial"``, the excitation ramped to zero, and the exception
+        re-raised; every completed point has already reached the sink.
+        """
+        t_start = time.perf_counter()
+        plans = [p for p in plans if p.points]
+        last_point: tuple[SweepPlan, PointPlan] | None = None
+        try:
+            for i, plan in enumerate(plans):
+                sink.begin(plan)
+                self.stats.sweeps.append(plan.name)
+                status = "partial"
+                try:
+                    for k, p in enumerate(plan.points):
+                        if i == 0 and k == 0:
+                            self._ramp(plan, p, rising=True)
+                        last_point = (plan, p)
+                        point = self.measure_point(plan, p)
+                        sink.point(plan, point)
+                        self.stats.points += 1
+                        self.stats.unsettled += not point.settled
+                        if self.progress is not None:
+                            self.progress(plan, p, k + 1, self.stats.signal_s)
+                    status = "complete"
+                finally:
+                    sink.end(plan, status)
+        finally:
+            if last_point is not None:
+                try:
+                    self._ramp(*last_point, rising=False)
+                except BaseException:  # never mask the original error by a failed ramp
+                    pass
+            self.stats.wall_s += time.perf_counter() - t_start
+        return self.stats
