@@ -23,10 +23,14 @@ Layout, format version 1 (every quantity carries a ``units`` attribute)::
         diagnostics/settle_blocks   (n,)        int64
         diagnostics/flags/<flag>    (n,)        bool      instrument events, excess_scatter
 
-Points are appended as they are measured: every dataset grows by one row, then
-``points_written`` is raised and the file flushed. A reader trusts only the first
-``points_written`` rows, so a sweep cut short by Ctrl-C or a crash keeps every completed
-point, and its ``status`` stays ``partial``. Complex values are stored as h5py's native
+Points are appended as they are measured: rows are written, then ``points_written`` is
+raised and the file flushed, at once for the first point and then whenever
+``flush_interval_s`` (0.25 s) of wall time has passed since the last write, and always when
+the sweep ends or is interrupted (a slow hardware point is written the moment it is done;
+a fast simulation is written in batches, since each HDF5 write costs ~0.1 ms). Datasets are created at the planned length (unwritten rows
+hold the fill value: NaN, false or 0) and cut to ``points_written`` when the sweep ends.
+A reader trusts only the first ``points_written`` rows, so a sweep cut short by Ctrl-C or a
+crash keeps every completed point, and its ``status`` stays ``partial``. Complex values are stored as h5py's native
 compound ``(r, i)`` type, which h5py reads back as complex.
 """
 
@@ -36,6 +40,7 @@ import datetime as _dt
 import json
 import os
 import socket
+import time
 from dataclasses import dataclass
 from importlib import metadata as _metadata
 from pathlib import Path
@@ -222,14 +227,15 @@ class Store:
         g.attrs["started_utc"] = utc_now()
         for k, v in attrs.items():
             g.attrs[k] = v
-        return SweepWriter(self, g, layout)
+        return SweepWriter(self, g, layout, rows=int(points_planned))
 
 
-def _grow(g, name: str, dtype, cols: int | None = None, units: str | None = None):
-    shape = (0,) if cols is None else (0, cols)
+def _grow(g, name: str, dtype, rows: int, cols: int | None = None, units: str | None = None):
+    shape = (rows,) if cols is None else (rows, cols)
     maxshape = (None,) if cols is None else (None, cols)
+    fill = {"f8": np.nan, "c16": complex(np.nan, np.nan)}.get(dtype)
     ds = g.create_dataset(name, shape=shape, maxshape=maxshape, dtype=dtype,
-                          chunks=(256,) if cols is None else (256, cols))
+                          chunks=(256,) if cols is None else (256, cols), fillvalue=fill)
     if units is not None:
         ds.attrs["units"] = units
     return ds
@@ -238,8 +244,13 @@ def _grow(g, name: str, dtype, cols: int | None = None, units: str | None = None
 class SweepWriter:
     """Appends points to one sweep group; implements the engine's ``Sink`` for one sweep."""
 
-    def __init__(self, store: Store, group, layout: SweepLayout):
+    def __init__(self, store: Store, group, layout: SweepLayout, rows: int = 0,
+                 flush_interval_s: float = 0.25):
         self.store = store
+        self.flush_interval_s = float(flush_interval_s)
+        self._pending: list[FRFPoint] = []
+        self._last_write = -float("inf")
+        self._capacity = int(rows)
         self.group = group
         self.layout = layout
         cols = layout.harmonics + 1
@@ -249,7 +260,7 @@ class SweepWriter:
         def add(path, dtype, getter, cols=None, unit=None):
             parent, _, leaf = path.rpartition("/")
             pg = group.require_group(parent) if parent else group
-            self._ds.append((_grow(pg, leaf, dtype, cols, unit), getter))
+            self._ds.append((_grow(pg, leaf, dtype, rows, cols, unit), getter))
 
         add("frequency_hz", "f8", lambda p: p.frequency_hz, unit="Hz")
         add("amplitude", "f8", lambda p: p.amplitude, unit=layout.excitation_unit)
@@ -284,16 +295,33 @@ class SweepWriter:
         store.file.flush()
 
     def append(self, point: FRFPoint) -> None:
-        """Write one point, then raise ``points_written`` and flush."""
-        k = self.n
+        """Queue one point; write the queue when the flush interval has passed."""
+        self._pending.append(point)
+        if time.monotonic() - self._last_write >= self.flush_interval_s:
+            self.write_pending()
+
+    def write_pending(self) -> None:
+        """Write the queued points, then raise ``points_written`` and flush."""
+        if not self._pending:
+            return
+        k0, k1 = self.n, self.n + len(self._pending)
+        if k1 > self._capacity:
+            self._capacity = max(2 * self._capacity, k1, 16)
+            for ds, _ in self._ds:
+                ds.resize(self._capacity, axis=0)
         for ds, get in self._ds:
-            ds.resize(k + 1, axis=0)
-            ds[k] = get(point)
-        self.n = k + 1
+            ds[k0:k1] = np.array([get(p) for p in self._pending], dtype=ds.dtype)
+        self.n = k1
+        self._pending.clear()
         self.group.attrs["points_written"] = self.n
         self.store.file.flush()
+        self._last_write = time.monotonic()
 
     def finish(self, status: str) -> None:
+        """Write what is queued, cut the datasets to the points written, set the status."""
+        self.write_pending()
+        for ds, _ in self._ds:
+            ds.resize(self.n, axis=0)
         self.group.attrs["status"] = status
         self.group.attrs["finished_utc"] = utc_now()
         self.store.file.flush()

@@ -1,0 +1,256 @@
+"""The stepped-sine engine against exact references.
+
+Truths: scipy's zero-order-hold discretisation (``cont2discrete`` + ``freqz``), closed-form
+harmonics of a polynomial nonlinearity, and the statistics of Gaussian noise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from sinelab.data.frf import COVERAGE_95, ResponseSpec
+from sinelab.instruments import open_instrument
+from sinelab.instruments.base import Channel, InstrumentBase, Record
+from sinelab.sweep.demod import Demodulator
+from sinelab.sweep.plan import Integration, Settling, frequency_grid, make_plans
+from sinelab.sweep.scheduler import Engine
+
+from conftest import resonance_tf
+
+FS = 10_000.0
+DELAY_SAMPLES = 3
+
+
+class ListSink:
+    """Collects the points of every sweep in memory."""
+
+    def __init__(self):
+        self.points: dict[str, list] = {}
+        self.status: dict[str, str] = {}
+
+    def begin(self, plan):
+        self.points[plan.name] = []
+
+    def point(self, plan, point):
+        self.points[plan.name].append(point)
+
+    def end(self, plan, status):
+        self.status[plan.name] = status
+
+
+def zoh_reference(num, den, fs, delay_samples, f):
+    """scipy: ZOH discretisation, times z^-d, evaluated on the unit circle."""
+    bd, ad, _ = signal.cont2discrete((num, den), 1.0 / fs, method="zoh")
+    w = 2 * np.pi * np.asarray(f) / fs
+    _, h = signal.freqz(np.ravel(bd), ad, worN=w)
+    return h * np.exp(-1j * w * delay_samples)
+
+
+def run(instrument, plans, responses=(ResponseSpec("H", "y/x"),)):
+    sink = ListSink()
+    stats = Engine(instrument, responses).run(plans, sink)
+    return sink, stats
+
+
+def resonance_instrument(noise_rms=0.0, seed=0, zeta=0.01):
+    num, den = resonance_tf(100.0, zeta)
+    return open_instrument({"kind": "sim:lti", "sample_rate_hz": FS, "numerator": num,
+                            "denominator": den, "delay_s": DELAY_SAMPLES / FS,
+                            "noise_rms": noise_rms, "seed": seed}), num, den
+
+
+def errors(points, num, den):
+    f = np.array([p.frequency_hz for p in points])
+    h = np.array([p.response["H"] for p in points])
+    ref = zoh_reference(num, den, FS, DELAY_SAMPLES, f)
+    return (f, np.abs(20 * np.log10(np.abs(h / ref))), np.abs(np.degrees(np.angle(h / ref))),
+            np.array([p.settled for p in points]))
+
+
+def test_adaptive_settling_meets_1e3_db_on_light_resonance():
+    """Acceptance: zeta = 0.01 with a 3-sample delay, 10 Hz..1 kHz, adaptive settling:
+    every point within 1e-3 dB and 0.01 deg of scipy's ZOH model."""
+    inst, num, den = resonance_instrument()
+    plans = make_plans(name="res", sample_rate_hz=FS, excitation_channel="x",
+                       frequency_hz=frequency_grid(start_hz=10, stop_hz=1000, points=60),
+                       amplitude=1.0, settling=Settling(mode="adaptive", tolerance=3e-5),
+                       integration=Integration(periods=10, harmonics=2))
+    sink, _ = run(inst, plans)
+    f, err_db, err_deg, settled = errors(sink.points["res"], num, den)
+    assert len(f) == 60 and sink.status["res"] == "complete"
+    assert err_db.max() < 1e-3, f"worst {err_db.max():.2e} dB at {f[err_db.argmax()]:.1f} Hz"
+    assert err_deg.max() < 0.01, f"worst {err_deg.max():.2e} deg at {f[err_deg.argmax()]:.1f} Hz"
+    assert settled.all()
+    # the resonance needs far longer settling than the 5-period minimum
+    sb = {round(p.frequency_hz): p.settle_s for p in sink.points["res"]}
+    assert max(sb.values()) > 20 * 5 / 100.0
+
+
+def test_short_fixed_settling_is_flagged():
+    """Fixed settling of 2 periods is far too short near a zeta = 0.01 resonance: every
+    point whose error exceeds 1e-3 dB or 0.01 deg must be flagged unsettled."""
+    inst, num, den = resonance_instrument()
+    plans = make_plans(name="res", sample_rate_hz=FS, excitation_channel="x",
+                       frequency_hz=frequency_grid(start_hz=10, stop_hz=1000, points=60),
+                       amplitude=1.0, settling=Settling(mode="fixed", periods=2),
+                       integration=Integration(periods=10, harmonics=2))
+    sink, _ = run(inst, plans)
+    f, err_db, err_deg, settled = errors(sink.points["res"], num, den)
+    wrong = (err_db > 1e-3) | (err_deg > 0.01)
+    assert wrong.sum() >= 20  # the test is about real transients
+    missed = f[wrong & settled]
+    assert missed.size == 0, f"wrong but flagged settled at {missed} Hz"
+    # and the transient estimate is of the size of the error actually made
+    tr = np.array([p.transient for p in sink.points["res"]])
+    rel_err = np.abs(np.array([p.response["H"] for p in sink.points["res"]])
+                     / zoh_reference(num, den, FS, DELAY_SAMPLES, f) - 1)
+    big = rel_err > 1e-2
+    assert np.all(tr[big] > 0.2 * rel_err[big])
+
+
+def test_uncertainty_covers_truth_at_stated_confidence():
+    """With output noise, |H - H_true| <= 1.73 u for about 95 % of 300 points."""
+    inst, num, den = resonance_instrument(noise_rms=0.02, seed=7, zeta=0.05)
+    plans = make_plans(name="noisy", sample_rate_hz=FS, excitation_channel="x",
+                       frequency_hz=frequency_grid(start_hz=20, stop_hz=1500, points=300),
+                       amplitude=1.0, settling=Settling(mode="adaptive", periods=10),
+                       integration=Integration(periods=20, harmonics=1))
+    sink, _ = run(inst, plans)
+    pts = sink.points["noisy"]
+    f = np.array([p.frequency_hz for p in pts])
+    h = np.array([p.response["H"] for p in pts])
+    u = np.array([p.response_uncertainty["H"] for p in pts])
+    ref = zoh_reference(num, den, FS, DELAY_SAMPLES, f)
+    r = np.abs(h - ref) / u
+    inside = np.mean(r <= COVERAGE_95)
+    assert 0.91 <= inside <= 0.985, inside
+    # E|dH|^2 / u^2 = 1 for a correct standard uncertainty
+    assert 0.75 < np.mean(r ** 2) < 1.3
+    # noise does not make the steady-state check cry wolf
+    assert np.mean([not p.settled for p in pts]) < 0.03
+
+
+class Polynomial(InstrumentBase):
+    """A memoryless instrument y = x + c2 x^2 + c3 x^3, with exactly known harmonics."""
+
+    kind = "test:polynomial"
+
+    def __init__(self, c2, c3, fs=FS):
+        self.c2, self.c3, self.sample_rate_hz = c2, c3, fs
+        self.outputs = (Channel("x", "V"),)
+        self.channels = (Channel("x", "V"), Channel("y", "V"))
+        self.blocks = []
+
+    def run(self, excitation):
+        self._check_block(excitation)
+        x = excitation["x"]
+        self.blocks.append(x.copy())
+        return Record({"x": x.copy(), "y": x + self.c2 * x ** 2 + self.c3 * x ** 3})
+
+    def describe(self):
+        return {"kind": self.kind}
+
+
+def test_harmonics_of_a_polynomial_through_the_engine():
+    a, c2, c3 = 0.8, 0.1, 0.05
+    inst = Polynomial(c2, c3)
+    plans = make_plans(name="poly", sample_rate_hz=FS, excitation_channel="x",
+                       frequency_hz=np.array([37.3, 123.4, 777.7]), amplitude=a,
+                       settling=Settling(mode="fixed", periods=1),
+                       integration=Integration(periods=10, harmonics=3))
+    sink, _ = run(inst, plans)
+    # x = a sin t: x^2 = a^2/2 (1 - cos 2t), x^3 = a^3 (3 sin t - sin 3t) / 4;
+    # Im(Z e^{jkt}) = Re Z sin kt + Im Z cos kt
+    z1 = a + c3 * 3 * a ** 3 / 4
+    z2 = -1j * c2 * a ** 2 / 2
+    z3 = -c3 * a ** 3 / 4
+    for p in sink.points["poly"]:
+        zy = p.phasor["y"]
+        np.testing.assert_allclose(zy[:3], [z1, z2, z3], rtol=0, atol=1e-12)
+        assert abs(zy[3]) < 1e-12
+        assert p.dc["y"] == pytest.approx(c2 * a ** 2 / 2, abs=1e-12)
+        assert p.thd["y"] == pytest.approx(math.hypot(abs(z2), abs(z3)) / abs(z1), rel=1e-9)
+        assert p.phasor["x"][0] == pytest.approx(a, abs=1e-12)
+        assert p.settled
+
+
+def seq_points(sink, plans):
+    """Blocks played for the points themselves, ramp-in included (not the ramp-out)."""
+    seq = []
+    for plan in plans:
+        for k, p in enumerate(plan.points):
+            n = sink.points[plan.name][k].settle_blocks + p.integration_blocks
+            if plan is plans[0] and k == 0:
+                n += plan.ramp_blocks
+            seq += [p] * n
+    return seq
+
+
+def test_excitation_is_phase_continuous_and_ramped():
+    inst = Polynomial(0.0, 0.0)
+    freqs = np.array([50.0, 61.7, 200.0, 1234.5])
+    plans = make_plans(name="p", sample_rate_hz=FS, excitation_channel="x",
+                       frequency_hz=freqs, amplitude=1.0, direction="up-down",
+                       settling=Settling(mode="fixed", periods=3),
+                       integration=Integration(periods=6, harmonics=1))
+    sink, _ = run(inst, plans)
+    assert list(sink.points) == ["p-up", "p-down"]
+    assert [p.frequency_hz for p in sink.points["p-down"]] == list(freqs[::-1])
+    # block frequencies in play order: ramp-in at the first point, then every point
+    # (settle + integration blocks), then the ramp-out at the last one
+    blocks = inst.blocks
+    seq = seq_points(sink, plans)
+    assert len(seq) < len(blocks)  # a ramp-out follows
+    seq += [plans[-1].points[-1]] * (len(blocks) - len(seq))
+    assert len(seq) == len(blocks)
+    # recover each block's starting phase by a least-squares fit in its local time
+    expected = 0.0
+    ramp_in, ramp_out = plans[0].ramp_blocks, len(blocks) - len(seq_points(sink, plans))
+    for i, (p, x) in enumerate(zip(seq, blocks)):
+        dem = Demodulator(p.frequency_hz, FS, x.size, 1)
+        # local fit: x = Im(Z exp(j w n)); starting phase = arg Z
+        w = x @ dem.basis.T @ dem.ginv
+        zloc = w[1] + 1j * w[2]
+        ramping = i < ramp_in or i >= len(blocks) - ramp_out
+        if not ramping:
+            assert abs(zloc) == pytest.approx(1.0, abs=1e-9)
+            d = (np.angle(zloc) - expected + np.pi) % (2 * np.pi) - np.pi
+            assert abs(d) < 1e-6, f"phase jump of {d:.3g} rad at {p.frequency_hz} Hz"
+        expected = (expected + dem.step) % (2 * np.pi)
+    # ramp: starts from zero, ends at zero
+    assert abs(blocks[0][0]) < 1e-12 and abs(blocks[0][1]) < 1e-3
+    assert np.max(np.abs(blocks[-1][-5:])) < 1e-2
+
+
+def test_signed_response_and_units():
+    inst, num, den = resonance_instrument(zeta=0.2)
+    plans = make_plans(name="s", sample_rate_hz=FS, excitation_channel="x",
+                       frequency_hz=np.array([30.0, 300.0]), amplitude=1.0,
+                       settling=Settling(mode="fixed", periods=40),
+                       integration=Integration(periods=10, harmonics=0))
+    sink, _ = run(inst, plans, (ResponseSpec("H", "y/x"), ResponseSpec("N", "-y/x")))
+    for p in sink.points["s"]:
+        assert p.response["N"] == -p.response["H"]
+        assert np.isnan(p.phasor["y"][1:]).all() if p.phasor["y"].size > 1 else True
+
+
+def test_rerun_is_bit_identical_with_seeded_noise():
+    """Same config, same seed: identical results, bit for bit (campaigns rely on it)."""
+    f = np.array([80.0, 100.0, 120.0])
+    kw = dict(sample_rate_hz=FS, excitation_channel="x", amplitude=1.0, frequency_hz=f,
+              direction="up-down", settling=Settling(mode="adaptive"),
+              integration=Integration(periods=10))
+    out = []
+    for _ in range(2):
+        inst, _, _ = resonance_instrument(noise_rms=1e-3, seed=5, zeta=0.05)
+        sink, _ = run(inst, make_plans(name="a", **kw))
+        out.append([(p.response["H"], p.response_uncertainty["H"], p.settle_blocks)
+                    for n in ("a-up", "a-down") for p in sink.points[n]])
+    assert out[0] == out[1]
+    inst, _, _ = resonance_instrument(noise_rms=1e-3, seed=6, zeta=0.05)
+    sink, _ = run(inst, make_plans(name="a", **kw))
+    assert sink.points["a-up"][0].response["H"] != out[0][0][0]
