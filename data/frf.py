@@ -72,7 +72,7 @@ class ResponseSpec:
 
     def unit(self, units: Mapping[str, str]) -> str:
         num, den = units.get(self.numerator, ""), units.get(self.denominator, "")
-        return "1" if num == den else f"{num}/{den}"
+        return f"{num}/{den}" if (num or den) else "1"
 
     def evaluate(self, z: Mapping[str, np.ndarray], u: Mapping[str, np.ndarray]):
         """Response and its standard uncertainty from fundamentals ``z`` and their ``u``.

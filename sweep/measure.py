@@ -58,6 +58,8 @@ def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: boo
     with open_instrument(cfg.instrument) as inst:
         check_plans(inst, plans, cfg.responses)
         layout = layout_for(inst, cfg)
+        if output.exists() and not output.is_file():
+            raise StoreError(f"{output}: exists and is not a file")
         if output.exists() and not (append or overwrite):
             raise StoreError(f"{output}: exists; use --append to add sweeps or --force to replace it")
         if append and output.exists():
