@@ -103,6 +103,8 @@ def load_config(path) -> SweepConfig:
         raise ConfigError(f"{p}: no such config file") from None
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not a UTF-8 text (TOML) file (byte {exc.start})") from None
     return parse_config(text, path=p)
 
 
