@@ -121,10 +121,18 @@ class Store:
         self.path = Path(path)
         if mode not in ("r", "w", "a"):
             raise StoreError(f"mode = {mode!r}: must be 'r', 'w' or 'a'")
-        if mode in ("r", "a") and not self.path.is_file():
-            raise StoreError(f"{self.path}: no such file")
-        if mode == "w" and self.path.exists():
-            raise StoreError(f"{self.path}: exists; choose another name or remove it first")
+        if mode in ("r", "a"):
+            if not self.path.exists():
+                raise StoreError(f"{self.path}: no such file")
+            if not self.path.is_file():
+                raise StoreError(f"{self.path}: not a file")
+            if not h5py.is_hdf5(self.path):
+                raise StoreError(f"{self.path}: not an HDF5 file")
+        if mode == "w":
+            if self.path.exists():
+                raise StoreError(f"{self.path}: exists; choose another name or remove it first")
+            if not self.path.parent.is_dir():
+                raise StoreError(f"{self.path}: folder {self.path.parent} does not exist")
         try:
             self.file = h5py.File(self.path, {"r": "r", "w": "w-", "a": "r+"}[mode])
         except OSError as exc:

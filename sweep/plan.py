@@ -170,6 +170,10 @@ class SweepPlan:
     integration: Integration
     ramp: Ramp
     ramp_blocks: int = field(default=0)
+    #: whether this sweep starts the run (ramp-in) and ends it (ramp-out): an up-down run
+    #: ramps in before its up sweep and out after its down sweep only
+    ramp_in: bool = True
+    ramp_out: bool = True
 
     @property
     def frequency_hz(self) -> np.ndarray:
@@ -189,7 +193,11 @@ class SweepPlan:
         ramp = 0.0
         if self.points:
             first, last = self.points[0], self.points[-1]
-            ramp = self.ramp_blocks * (first.block_samples + last.block_samples) / self.sample_rate_hz
+            # ramp-in in blocks of the first point, ramp-out in blocks of the last (as the
+            # scheduler plays them: ramp_blocks_for(ramp, point) each)
+            ramp = (self.ramp_in * self.ramp_blocks * first.block_samples
+                    + self.ramp_out * ramp_blocks_for(self.ramp, last) * last.block_samples
+                    ) / self.sample_rate_hz
         lo = sum(self.point_time_s(p, "min") for p in self.points)
         hi = sum(self.point_time_s(p, "max") for p in self.points)
         return lo + ramp, hi + ramp
@@ -212,7 +220,7 @@ def frequency_grid(*, start_hz=None, stop_hz=None, points=None, spacing="log",
         if np.any(np.diff(f) <= 0):
             i = int(np.flatnonzero(np.diff(f) <= 0)[0])
             raise ConfigError(
-                f"frequencies.list_hz = {list(f)!r}: must be strictly increasing "
+                f"frequencies.list_hz = {f.tolist()!r}: must be strictly increasing "
                 f"({f[i]:g} then {f[i + 1]:g}); use direction = \"down\" to sweep downwards"
             )
         return f
@@ -300,8 +308,9 @@ CHECK_BLOCKS = 8
 def _point(index, f, amp, fs, settling: Settling, integration: Integration) -> PointPlan:
     if f > MAX_FRACTION_OF_FS * fs:
         raise ConfigError(
-            f"frequency {f:g} Hz: must be <= {MAX_FRACTION_OF_FS:g} x sample_rate_hz = "
-            f"{MAX_FRACTION_OF_FS * fs:g} Hz (at least {1 / MAX_FRACTION_OF_FS:g} samples per period)"
+            f"frequencies: {f:g} Hz is too high: must be <= {MAX_FRACTION_OF_FS:g} x "
+            f"instrument.sample_rate_hz = {MAX_FRACTION_OF_FS * fs:g} Hz "
+            f"(at least {1 / MAX_FRACTION_OF_FS:g} samples per period)"
         )
     h_valid = max(k for k in range(1, integration.harmonics + 2) if k * f < 0.5 * fs)
     total_periods = max(integration.periods, _ceil(integration.min_s * f))
@@ -340,7 +349,8 @@ def make_plans(*, name: str, sample_rate_hz: float, excitation_channel: str,
     """
     if direction not in ("up", "down", "up-down"):
         raise ConfigError(f"frequencies.direction = {direction!r}: must be 'up', 'down' or 'up-down'")
-    if not (isinstance(sample_rate_hz, (int, float)) and sample_rate_hz > 0):
+    if not (isinstance(sample_rate_hz, (int, float)) and math.isfinite(sample_rate_hz)
+            and sample_rate_hz > 0):
         raise ConfigError(f"instrument.sample_rate_hz = {sample_rate_hz!r}: must be a number > 0 (Hz)")
     f = np.asarray(frequency_hz, dtype=float)
     amps = amplitude_at(amplitude, f)
@@ -348,7 +358,7 @@ def make_plans(*, name: str, sample_rate_hz: float, excitation_channel: str,
            for i, (fi, ai) in enumerate(zip(f, amps))]
     directions = ["up", "down"] if direction == "up-down" else [direction]
     plans = []
-    for d in directions:
+    for i, d in enumerate(directions):
         ordered = pts if d == "up" else pts[::-1]
         ordered = tuple(dataclasses.replace(p, index=k) for k, p in enumerate(ordered))
         ramp_blocks = ramp_blocks_for(ramp, ordered[0])
@@ -356,5 +366,5 @@ def make_plans(*, name: str, sample_rate_hz: float, excitation_channel: str,
             name=f"{name}-{d}" if direction == "up-down" else name, direction=d,
             sample_rate_hz=float(sample_rate_hz), excitation_channel=excitation_channel,
             points=ordered, settling=settling, integration=integration, ramp=ramp,
-            ramp_blocks=ramp_blocks))
+            ramp_blocks=ramp_blocks, ramp_in=i == 0, ramp_out=i == len(directions) - 1))
     return tuple(plans)

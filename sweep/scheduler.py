@@ -222,9 +222,9 @@ class Engine:
                 status = "partial"
                 try:
                     for k, p in enumerate(plan.points):
+                        last_point = (plan, p)  # before the ramp-in: a failure there ramps out too
                         if i == 0 and k == 0:
                             self._ramp(plan, p, rising=True)
-                        last_point = (plan, p)
                         point = self.measure_point(plan, p)
                         sink.point(plan, point)
                         self.stats.points += 1

@@ -74,6 +74,9 @@ def extrapolate(history: np.ndarray, u_residual: np.ndarray):
     with np.errstate(divide="ignore", invalid="ignore"):
         future = ((a1 + a2) * d[-1] + a2 * d[-2]) / (1.0 - a1 - a2)
     z_inf = np.where(radius < RHO_MAX, history[-1] + future, np.nan)
+    # differences at round-off level carry no transient (and fit no meaningful recursion)
+    quiet = np.max(np.abs(d), axis=0) <= ROUNDOFF * np.abs(history[-1])
+    z_inf = np.where(quiet, history[-1], z_inf)
     u_res = np.nan_to_num(np.asarray(u_residual, dtype=float), nan=np.inf)
     spare = y.shape[0] - 2
     if spare >= 1:
