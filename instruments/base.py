@@ -138,15 +138,6 @@ class InstrumentBase:
     outputs: tuple[Channel, ...] = ()
     flag_names: tuple[str, ...] = ()
 
-    def channel(self, name: str) -> Channel:
-        for ch in self.channels:
-            if ch.name == name:
-                return ch
-        raise ConfigError(
-            f"channel {name!r} is not recorded by {self.kind}; "
-            f"channels: {', '.join(c.name for c in self.channels)}"
-        )
-
     def output(self, name: str) -> Channel:
         for ch in self.outputs:
             if ch.name == name:
