@@ -15,8 +15,9 @@ This is what "successive estimates agree" has to mean for lightly damped systems
 successive blocks can agree to 1e-4 while the estimate is still 1e-2 away from its steady
 value.
 
-Noise. Differences of pure noise extrapolate to about the noise of one block, which the
-check allows (``K_NOISE`` standard deviations). The noise level is the smaller of the
+Noise. The extrapolated value is a linear combination of the last estimates, so its noise
+is the noise of one block times the norm of the weights (large when the fitted recursion
+has a root near 1); the check allows ``K_NOISE`` standard deviations of that. The noise level is the smaller of the
 residual-based uncertainty of a block (which a transient ringing in the residual inflates)
 and the scatter the Prony fit leaves (which a transient of one or two modes does not).
 """
@@ -53,6 +54,9 @@ def extrapolate(history: np.ndarray, u_residual: np.ndarray):
         Extrapolated steady value (``nan`` where the recursion does not converge).
     u_block : ndarray, shape (C,)
         Noise standard uncertainty of one block estimate used for the allowance.
+    weights : ndarray, complex, shape (3, C)
+        ``z_inf`` as a combination of the last three estimates (last first), which the
+        noise allowance of the check needs.
     """
     d = np.diff(history, axis=0)[-FIT_DIFFS:]
     y, p1, p2 = d[2:], d[1:-1], d[:-2]
@@ -74,20 +78,36 @@ def extrapolate(history: np.ndarray, u_residual: np.ndarray):
     with np.errstate(divide="ignore", invalid="ignore"):
         future = ((a1 + a2) * d[-1] + a2 * d[-2]) / (1.0 - a1 - a2)
     z_inf = np.where(radius < RHO_MAX, history[-1] + future, np.nan)
-    # differences at round-off level carry no transient (and fit no meaningful recursion)
-    quiet = np.max(np.abs(d), axis=0) <= ROUNDOFF * np.abs(history[-1])
-    z_inf = np.where(quiet, history[-1], z_inf)
     u_res = np.nan_to_num(np.asarray(u_residual, dtype=float), nan=np.inf)
     spare = y.shape[0] - 2
     if spare >= 1:
+        # with d_j = eps_j - eps_{j-1} (noise eps of one block, E|eps|^2 = u^2), the fit
+        # residual is e_j = eps_j - (1 + a1) eps_{j-1} + (a1 - a2) eps_{j-2} + a2 eps_{j-3}
         e = y - a1 * p1 - a2 * p2
-        # a difference of noise carries it twice, the recursion adds |a1|^2, |a2|^2 more
-        gain = 2.0 + np.abs(1.0 + a1) ** 2 + np.abs(a1 - a2) ** 2 + np.abs(a2) ** 2
-        u_prony = np.sqrt(np.sum(np.abs(e) ** 2, axis=0) / spare / gain * 2.0)
+        gain = 1.0 + np.abs(1.0 + a1) ** 2 + np.abs(a1 - a2) ** 2 + np.abs(a2) ** 2
+        u_prony = np.sqrt(np.sum(np.abs(e) ** 2, axis=0) / spare / gain)
         u_block = np.minimum(u_res, u_prony)
     else:
         u_block = u_res
-    return z_inf, np.where(np.isfinite(u_block), u_block, 0.0)
+    u_block = np.where(np.isfinite(u_block), u_block, 0.0)
+    # a recursion fitted to pure noise may not converge: when the last differences are
+    # all within the residual noise, there is no transient to extrapolate, and the fit's
+    # scatter is no noise estimate either
+    noisy = np.isnan(z_inf) & (np.max(np.abs(d[-3:]), axis=0)
+                               <= K_NOISE * np.sqrt(2.0) * np.nan_to_num(u_res, posinf=0.0))
+    u_block = np.where(noisy, np.nan_to_num(u_res, posinf=0.0), u_block)
+    # differences at round-off level carry no transient either
+    quiet = np.max(np.abs(d), axis=0) <= ROUNDOFF * np.abs(history[-1])
+    z_inf = np.where(noisy, history[-1], z_inf)
+    z_inf = np.where(quiet, history[-1], z_inf)
+    # z_inf = z0 (1 + (a1 + a2)/D) - z1 a1/D - z2 a2/D with D = 1 - a1 - a2, z0 the last
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = 1.0 - a1 - a2
+        weights = np.stack((1.0 + (a1 + a2) / den, -a1 / den, -a2 / den))
+    plain = quiet | (np.isnan(weights).any(axis=0)) | np.isclose(z_inf, history[-1], rtol=0,
+                                                                    atol=0)
+    weights = np.where(plain, np.array([1.0, 0.0, 0.0])[:, None], weights)
+    return z_inf, u_block, weights
 
 
 def check(history: np.ndarray, n_integration: int, u_residual: np.ndarray,
@@ -115,11 +135,17 @@ def check(history: np.ndarray, n_integration: int, u_residual: np.ndarray,
         Largest estimated relative transient over channels (``inf`` when not converging).
     """
     mean = history[-n_integration:].mean(axis=0)
-    z_inf, u_block = extrapolate(history, u_residual)
+    z_inf, u_block, weights = extrapolate(history, u_residual)
     left = np.abs(mean - z_inf)
     left = np.where(np.isfinite(left), left, np.inf)
     scale = np.abs(mean)
-    allow = K_NOISE * u_block + ROUNDOFF * scale
+    # noise gain of mean - z_inf as a linear combination of the (independent) estimates
+    m = max(n_integration, 3)
+    w = np.zeros((m, history.shape[1]), dtype=complex)
+    w[:n_integration] = 1.0 / n_integration
+    w[:3] -= weights
+    gain = np.sqrt(np.sum(np.abs(w) ** 2, axis=0))
+    allow = K_NOISE * u_block * gain + ROUNDOFF * scale
     ok = left <= tolerance * scale + allow
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = np.where(scale > 0, left / scale, np.where(left > allow, np.inf, 0.0))
