@@ -151,3 +151,261 @@ class DiscreteSS:
                 h = 0.0
             out[i] = (h + self.d0 + self.d1 * zinv) * zinv ** self.delay_samples
         return out.reshape(np.shape(frequency_hz))
+
+
+# -- discrete transfer functions for the loop simulator --------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class DiscreteTF:
+    """A discrete SISO block as the loop simulator runs it: a cascade of second-order
+    sections (transposed direct form II), then a delay of ``delay_samples`` samples.
+
+    ``sos`` has shape (n_sections, 6): ``b0 b1 b2 1 a1 a2`` per row (scipy's layout).
+    The cascade itself is proper (it may feed through); a strictly proper block is
+    written with its leading ``z^-1`` moved into the delay, so the simulator can compute
+    every delayed block's output before its input is known.
+    """
+
+    sos: np.ndarray
+    delay_samples: int
+    sample_rate_hz: float
+
+    @classmethod
+    def from_ba(cls, b, a, sample_rate_hz: float, delay_samples: int = 0) -> "DiscreteTF":
+        """From polynomials in ``z^-1`` (``b[0] + b[1] z^-1 + ...``)."""
+        from scipy.signal import tf2sos
+
+        b = np.atleast_1d(np.asarray(b, dtype=float))
+        a = np.atleast_1d(np.asarray(a, dtype=float))
+        b = b / a[0]
+        a = a / a[0]
+        # move leading zeros of b (pure delays) into the delay line
+        lead = 0
+        while lead < b.size - 1 and b[lead] == 0.0:
+            lead += 1
+        b = b[lead:]
+        n = max(b.size, a.size)
+        b = np.concatenate((b, np.zeros(n - b.size)))
+        a = np.concatenate((a, np.zeros(n - a.size)))
+        if n == 1:
+            sos = np.array([[b[0], 0.0, 0.0, 1.0, 0.0, 0.0]])
+        else:
+            sos = tf2sos(b, a)
+        return cls(sos=np.ascontiguousarray(sos, dtype=float),
+                   delay_samples=int(delay_samples) + lead, sample_rate_hz=float(sample_rate_hz))
+
+    def freqresp(self, frequency_hz) -> np.ndarray:
+        f = np.asarray(frequency_hz, dtype=float)
+        z = np.exp(2j * np.pi * f / self.sample_rate_hz)
+        zi = 1.0 / z
+        h = np.ones(f.shape, dtype=complex)
+        for b0, b1, b2, _, a1, a2 in self.sos:
+            h *= (b0 + b1 * zi + b2 * zi * zi) / (1.0 + a1 * zi + a2 * zi * zi)
+        return h * zi ** self.delay_samples
+
+
+def discretise_tustin(tf: TransferFunction, sample_rate_hz: float,
+                      prewarp_hz: float | None = None) -> DiscreteTF:
+    """Bilinear (Tustin) discretisation, as a controller runs on a microcontroller.
+
+    ``s = K (1 - z^-1)/(1 + z^-1)`` with ``K = 2 fs``, or, prewarped to be exact at
+    ``prewarp_hz``, ``K = w_p / tan(w_p / (2 fs))``. A delay of the continuous block must
+    be a whole number of samples (it becomes ``z^-d``).
+    """
+    from scipy.signal import bilinear_zpk, tf2zpk, zpk2sos
+
+    if prewarp_hz is None:
+        k = 2.0 * sample_rate_hz
+    else:
+        wp = 2.0 * np.pi * prewarp_hz
+        if not (0 < prewarp_hz < sample_rate_hz / 2):
+            raise ConfigError(f"prewarp_hz = {prewarp_hz!r}: must be > 0 and below Nyquist")
+        k = wp / np.tan(wp / (2.0 * sample_rate_hz))
+    ratio = tf.delay_s * sample_rate_hz
+    d = int(round(ratio))
+    if abs(ratio - d) > 1e-9:
+        raise ConfigError(
+            f"delay_s = {tf.delay_s!r}: a Tustin block's delay must be a whole number of "
+            f"samples (1/{sample_rate_hz:g} s); use a zoh block for fractional delays"
+        )
+    z, p, g = tf2zpk(tf.numerator, tf.denominator)
+    zd, pd, gd = bilinear_zpk(z, p, g, k / 2.0)
+    sos = zpk2sos(zd, pd, gd) if len(pd) else np.array([[gd, 0, 0, 1, 0, 0]], float)
+    return DiscreteTF(sos=np.ascontiguousarray(sos, float), delay_samples=d,
+                      sample_rate_hz=float(sample_rate_hz))
+
+
+def discretise_zoh(tf: TransferFunction, sample_rate_hz: float) -> DiscreteTF:
+    """Exact ZOH discretisation (fractional delay included, see the module docstring) as a
+    cascade of sections and a delay line."""
+    from scipy.signal import ss2tf
+
+    m = tf.discretise(sample_rate_hz)
+    n = m.order
+    if n == 0:
+        b = np.array([m.d0, m.d1])
+        return DiscreteTF.from_ba(b, [1.0], sample_rate_hz, m.delay_samples)
+    # augment the state with u[k-1] (for Gamma1): x' = [x; u_prev]
+    a = np.zeros((n + 1, n + 1))
+    a[:n, :n] = m.phi
+    a[:n, n] = m.g1
+    bb = np.zeros((n + 1, 1))
+    bb[:n, 0] = m.g0
+    bb[n, 0] = 1.0
+    c = np.concatenate((m.c, [m.d1]))[None, :]
+    num, den = ss2tf(a, bb, c, np.array([[m.d0]]))
+    # ss2tf gives polynomials in z (descending); as polynomials in z^-1 they are the same
+    # coefficient lists (both of degree n + 1)
+    return DiscreteTF.from_ba(num[0], den, sample_rate_hz, m.delay_samples)
+
+
+# -- static nonlinearities ------------------------------------------------------------
+
+
+class Nonlinearity:
+    """A static (memoryless, or with relay memory) nonlinearity ``w = phi(x)``.
+
+    Subclasses give ``phi`` (vectorised), the closed-form describing function
+    ``describing_function(a)`` (the complex gain of the fundamental for ``x = a sin wt``),
+    and ``kernel()``: a code and four parameters for the compiled simulator.
+    """
+
+    code: int = -1
+    name: str = ""
+
+    def phi(self, x):
+        raise TypeError(f"{type(self).__name__} does not define phi")
+
+    def describing_function(self, amplitude):
+        raise TypeError(f"{type(self).__name__} does not define a describing function")
+
+    def kernel(self) -> tuple[int, np.ndarray]:
+        raise TypeError(f"{type(self).__name__} cannot be simulated")
+
+    def describe(self) -> dict:
+        return {"kind": self.name, **{k: v for k, v in vars(self).items() if not k.startswith("_")}}
+
+
+def _positive(name, value, allow_zero=True):
+    ok = value >= 0 if allow_zero else value > 0
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not ok or not np.isfinite(value):
+        raise ConfigError(f"nonlinearity.{name} = {value!r}: must be a number "
+                          f"{'>= 0' if allow_zero else '> 0'}")
+    return float(value)
+
+
+class DeadZone(Nonlinearity):
+    """Dead zone with gain limit: ``phi = 0`` for ``|x| <= delta``, else
+    ``alpha (x - delta sign x)`` (the paper's variable gain, eqs. 5-7)."""
+
+    code = 0
+    name = "deadzone"
+
+    def __init__(self, alpha: float, delta: float):
+        self.alpha = _positive("alpha", alpha)
+        self.delta = _positive("delta", delta)
+
+    def phi(self, x):
+        x = np.asarray(x, dtype=float)
+        return self.alpha * np.sign(x) * np.maximum(np.abs(x) - self.delta, 0.0)
+
+    def describing_function(self, amplitude):
+        """``alpha [1 - (2/pi)(asin(d/a) + (d/a) sqrt(1 - (d/a)^2))]`` for ``a > delta``, 0
+        below (eq. 10)."""
+        a = np.asarray(amplitude, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.clip(self.delta / a, 0.0, 1.0)
+        d = self.alpha * (1.0 - (2.0 / np.pi) * (np.arcsin(r) + r * np.sqrt(1.0 - r * r)))
+        return np.where(a > self.delta, d, 0.0) + 0j
+
+    def kernel(self):
+        return self.code, np.array([self.alpha, self.delta, 0.0, 0.0])
+
+
+class Saturation(Nonlinearity):
+    """Saturating gain: ``phi = clip(alpha x, -limit, limit)``."""
+
+    code = 1
+    name = "saturation"
+
+    def __init__(self, alpha: float, limit: float):
+        self.alpha = _positive("alpha", alpha, allow_zero=False)
+        self.limit = _positive("limit", limit, allow_zero=False)
+
+    def phi(self, x):
+        return np.clip(self.alpha * np.asarray(x, dtype=float), -self.limit, self.limit)
+
+    def describing_function(self, amplitude):
+        a = np.asarray(amplitude, dtype=float)
+        xs = self.limit / self.alpha
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.clip(xs / a, 0.0, 1.0)
+        d = (2.0 * self.alpha / np.pi) * (np.arcsin(r) + r * np.sqrt(1.0 - r * r))
+        return np.where(a <= xs, self.alpha, d) + 0j
+
+    def kernel(self):
+        return self.code, np.array([self.alpha, self.limit, 0.0, 0.0])
+
+
+class Relay(Nonlinearity):
+    """Relay of output ``±amplitude``, switching at ``±hysteresis`` (0: ideal relay).
+
+    With hysteresis the output keeps its sign until the input crosses the opposite
+    threshold, so the describing function is complex (a lag).
+    """
+
+    code = 2
+    name = "relay"
+
+    def __init__(self, amplitude: float, hysteresis: float = 0.0):
+        self.amplitude = _positive("amplitude", amplitude, allow_zero=False)
+        self.hysteresis = _positive("hysteresis", hysteresis)
+
+    def phi(self, x, state: float = 1.0):
+        """Sample by sample (the relay has memory); ``state`` is the initial output sign."""
+        x = np.atleast_1d(np.asarray(x, dtype=float))
+        out = np.empty_like(x)
+        s = 1.0 if state >= 0 else -1.0
+        h = self.hysteresis
+        for i, v in enumerate(x):
+            if v > h:
+                s = 1.0
+            elif v < -h:
+                s = -1.0
+            elif h == 0.0 and v == 0.0:
+                s = 0.0 if h == 0.0 else s
+            out[i] = self.amplitude * s
+        return out
+
+    def describing_function(self, amplitude):
+        """``(4 M / (pi a)) (sqrt(1 - (h/a)^2) - j h/a)`` for ``a > h``, 0 below."""
+        a = np.asarray(amplitude, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.clip(self.hysteresis / a, 0.0, 1.0)
+            d = 4.0 * self.amplitude / (np.pi * a) * (np.sqrt(1.0 - r * r) - 1j * r)
+        return np.where(a > self.hysteresis, d, 0.0 + 0j)
+
+    def kernel(self):
+        return self.code, np.array([self.amplitude, self.hysteresis, 0.0, 0.0])
+
+
+NONLINEARITIES = {"deadzone": DeadZone, "saturation": Saturation, "relay": Relay}
+
+
+def nonlinearity_from_config(table) -> Nonlinearity:
+    """``{kind = "deadzone", alpha = 10, delta = 2e-8}`` and the like."""
+    from sinelab.data.validate import Section
+
+    sec = Section(table, "instrument.nonlinearity")
+    kind = sec.string("kind", choices=tuple(NONLINEARITIES))
+    if kind == "deadzone":
+        nl = DeadZone(sec.number("alpha", ge=0), sec.number("delta", ge=0))
+    elif kind == "saturation":
+        nl = Saturation(sec.number("alpha", gt=0), sec.number("limit", gt=0))
+    else:
+        nl = Relay(sec.number("amplitude", gt=0), sec.number("hysteresis", 0.0, ge=0))
+    sec.raw("input")
+    sec.raw("output")
+    sec.finish()
+    return nl

@@ -19,10 +19,57 @@ def _lti(config: Mapping[str, Any]) -> Instrument:
     return LTIInstrument.from_config(config)
 
 
+def _loop(config: Mapping[str, Any]) -> Instrument:
+    from .loop import loop_from_config
+
+    return loop_from_config(config)
+
+
+def _cd_drive(config: Mapping[str, Any]) -> Instrument:
+    from .cddrive import CDDrive
+
+    return CDDrive.from_config(config)
+
+
 #: kind -> factory taking the ``[instrument]`` table.
 KINDS: dict[str, Callable[[Mapping[str, Any]], Instrument]] = {
     "sim:lti": _lti,
+    "sim:loop": _loop,
+    "sim:cd-drive": _cd_drive,
 }
+
+
+def _kind(config: Mapping[str, Any]) -> str:
+    if not isinstance(config, Mapping):
+        raise ConfigError(f"[instrument] must be a table, got {config!r}")
+    kind = config.get("kind")
+    if kind is None:
+        raise ConfigError("instrument.kind is missing: one of " + ", ".join(sorted(KINDS)))
+    if kind not in KINDS:
+        raise ConfigError(
+            f"instrument.kind = {kind!r}: must be one of " + ", ".join(repr(k) for k in sorted(KINDS))
+        )
+    return kind
+
+
+def sample_rate_of(config: Mapping[str, Any]) -> float:
+    """The sample rate an ``[instrument]`` table will run at, without opening it.
+
+    ``sample_rate_hz`` when given; ``sim:cd-drive`` defaults to its parameter set's.
+    """
+    from sinelab.data.validate import check_number
+
+    kind = _kind(config)
+    if "sample_rate_hz" in config:
+        return float(check_number("instrument.sample_rate_hz", config["sample_rate_hz"],
+                                  unit="Hz", gt=0))
+    if kind == "sim:cd-drive":
+        from .cddrive import load_parameters
+
+        path = config.get("parameters")
+        return float(load_parameters(path if isinstance(path, str) else None)
+                     ["sample_rate_hz"]["value"])
+    raise ConfigError("instrument.sample_rate_hz is missing: it is required")
 
 
 def open_instrument(config: Mapping[str, Any]) -> Instrument:
@@ -38,13 +85,4 @@ def open_instrument(config: Mapping[str, Any]) -> Instrument:
     ConfigError
         Unknown kind or a bad backend key; the message names the key.
     """
-    if not isinstance(config, Mapping):
-        raise ConfigError(f"[instrument] must be a table, got {config!r}")
-    kind = config.get("kind")
-    if kind is None:
-        raise ConfigError("instrument.kind is missing: one of " + ", ".join(sorted(KINDS)))
-    if kind not in KINDS:
-        raise ConfigError(
-            f"instrument.kind = {kind!r}: must be one of " + ", ".join(repr(k) for k in sorted(KINDS))
-        )
-    return KINDS[kind](config)
+    return KINDS[_kind(config)](config)

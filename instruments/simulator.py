@@ -44,3 +44,100 @@ def ss_siso_run(phi, g0, g1, c, d0, d1, x, u0, u1, y):  # pragma: no cover - com
             xn[i] = s
         for i in range(n):
             x[i] = xn[i]
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def loop_run(n, ops, s,
+             sos, zst, blk_sec0, blk_nsec, blk_in, blk_delay, dbuf, blk_d0, dptr,
+             term0, nterm, term_sig, term_coef,
+             nl_code, nl_par, nl_in, nl_state,
+             post_limit, limit_count,
+             in_sig, exc, noise, gate,
+             alarm_sig, alarm_thr, alarm_count,
+             upd_blocks, rec_sig, rec):  # pragma: no cover - compiled
+    """Run a compiled Lur'e loop for ``n`` samples (see :class:`sinelab.instruments.loop.Program`).
+
+    Per sample: write the external inputs, execute ``ops`` in order. Each op produces one
+    signal; its row is ``kind, index, output signal, noise row, gate row, limited``, kinds
+    0 = delayed block output from its delay line, 1 = feed-through block computed now,
+    2 = summing junction, 3 = the nonlinearity. The produced signal is post-processed (add
+    noise, apply a gate mask, clip at its limit and count; -1/0 = none). Then count alarms,
+    record (``rec`` is (n_record, n)), and advance every delayed block with its now known
+    input. All state arrays are updated in place, so the next call continues exactly.
+    """
+    n_in = in_sig.shape[0]
+    n_ops = ops.shape[0]
+    n_alarm = alarm_sig.shape[0]
+    n_rec = rec_sig.shape[0]
+    n_upd = upd_blocks.shape[0]
+    for k in range(n):
+        for j in range(n_in):
+            s[in_sig[j]] = exc[j, k]
+        for o in range(n_ops):
+            kind = ops[o, 0]
+            idx = ops[o, 1]
+            out = ops[o, 2]
+            if kind == 0:
+                y = dbuf[blk_d0[idx] + dptr[idx]]
+            elif kind == 1:
+                y = s[blk_in[idx]]
+                for q in range(blk_sec0[idx], blk_sec0[idx] + blk_nsec[idx]):
+                    x = y
+                    y = sos[q, 0] * x + zst[q, 0]
+                    zst[q, 0] = sos[q, 1] * x - sos[q, 3] * y + zst[q, 1]
+                    zst[q, 1] = sos[q, 2] * x - sos[q, 4] * y
+            elif kind == 2:
+                y = 0.0
+                for t in range(term0[idx], term0[idx] + nterm[idx]):
+                    y += term_coef[t] * s[term_sig[t]]
+            else:
+                x = s[nl_in]
+                if nl_code == 0:      # dead zone with gain limit
+                    if x > nl_par[1]:
+                        y = nl_par[0] * (x - nl_par[1])
+                    elif x < -nl_par[1]:
+                        y = nl_par[0] * (x + nl_par[1])
+                    else:
+                        y = 0.0
+                elif nl_code == 1:    # saturation
+                    y = nl_par[0] * x
+                    if y > nl_par[1]:
+                        y = nl_par[1]
+                    elif y < -nl_par[1]:
+                        y = -nl_par[1]
+                else:                 # relay with hysteresis (state: last sign)
+                    if x > nl_par[1]:
+                        nl_state[0] = 1.0
+                    elif x < -nl_par[1]:
+                        nl_state[0] = -1.0
+                    y = nl_par[0] * nl_state[0]
+            if ops[o, 3] >= 0:
+                y += noise[ops[o, 3], k]
+            if ops[o, 4] >= 0:
+                y *= gate[ops[o, 4], k]
+            if ops[o, 5]:
+                lim = post_limit[out]
+                if y > lim:
+                    y = lim
+                    limit_count[out] += 1
+                elif y < -lim:
+                    y = -lim
+                    limit_count[out] += 1
+            s[out] = y
+        for a in range(n_alarm):
+            if abs(s[alarm_sig[a]]) > alarm_thr[a]:
+                alarm_count[a] += 1
+        for r in range(n_rec):
+            rec[r, k] = s[rec_sig[r]]
+        for u in range(n_upd):
+            b = upd_blocks[u]
+            y = s[blk_in[b]]
+            for q in range(blk_sec0[b], blk_sec0[b] + blk_nsec[b]):
+                x = y
+                y = sos[q, 0] * x + zst[q, 0]
+                zst[q, 0] = sos[q, 1] * x - sos[q, 3] * y + zst[q, 1]
+                zst[q, 1] = sos[q, 2] * x - sos[q, 4] * y
+            dbuf[blk_d0[b] + dptr[b]] = y
+            dptr[b] += 1
+            if dptr[b] == blk_delay[b]:
+                dptr[b] = 0

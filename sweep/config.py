@@ -4,7 +4,8 @@ A config has these tables (every key is checked; unknown keys are errors)::
 
     name = "resonance"                  # sweep name: letters, digits, _ . -
     description = "..."                 # optional
-    [instrument]   kind, sample_rate_hz, kind-specific keys (see the backend)
+    [instrument]   kind, sample_rate_hz (where the backend has no default),
+                   kind-specific keys (see the backend)
     [excitation]   channel, amplitude (number or {frequency_hz=[..], value=[..]}),
                    ramp_periods (10), ramp_min_s (0)
     [frequencies]  start_hz, stop_hz, points, spacing ("log"|"lin") | list_hz,
@@ -127,9 +128,9 @@ def config_from_table(table: Mapping[str, Any], *, source: str = "",
     inst = top.raw("instrument")
     if not isinstance(inst, Mapping):
         raise ConfigError(f"[instrument] must be a table, got {inst!r}")
-    inst_sec = Section(inst, "instrument")
-    inst_sec.string("kind")
-    fs = inst_sec.number("sample_rate_hz", unit="Hz", gt=0)
+    from sinelab.instruments.registry import sample_rate_of
+
+    fs = sample_rate_of(inst)
 
     exc = Section(top.raw("excitation"), "excitation")
     channel = exc.string("channel")

@@ -123,6 +123,35 @@ class Demodulator:
         return BlockEstimate(z=z, dc=coef[:, 0], residual_ss=np.maximum(ss, 0.0),
                              dof=self.n - 1 - 2 * h, unit_u=self.unit_u)
 
+    def blocks(self, data: np.ndarray, phases: np.ndarray) -> BlockEstimate:
+        """Fit ``B`` consecutive blocks at once.
+
+        Parameters
+        ----------
+        data : ndarray, shape (C, B, N)
+        phases : ndarray, shape (B,)
+            Excitation phase at each block's first sample, rad.
+
+        Returns
+        -------
+        BlockEstimate
+            With a leading block axis: ``z`` (B, C, H), ``dc`` and ``residual_ss`` (B, C).
+        """
+        c, b, n = data.shape
+        w = (data.reshape(c * b, n) @ self.basis.T).reshape(c, b, -1).transpose(1, 0, 2)
+        coef = w @ self.ginv                      # (B, C, 1 + 2H)
+        h = self.h
+        rot = np.exp(-1j * np.outer(phases, self._orders))[:, None, :]
+        z = (coef[..., 1:h + 1] + 1j * coef[..., h + 1:]) * rot
+        ss = np.einsum("cbn,cbn->bc", data, data) - np.einsum("bck,bck->bc", coef, w)
+        return BlockEstimate(z=z, dc=coef[..., 0], residual_ss=np.maximum(ss, 0.0),
+                             dof=self.n - 1 - 2 * h, unit_u=self.unit_u)
+
+    def excitation_blocks(self, amplitude: float, phases: np.ndarray) -> np.ndarray:
+        """``amplitude * sin`` over ``len(phases)`` consecutive blocks, flattened."""
+        return (amplitude * (np.cos(phases)[:, None] * self.sin1
+                             + np.sin(phases)[:, None] * self.cos1)).ravel()
+
 
 @dataclass(frozen=True, eq=False)
 class PointEstimate:
@@ -176,18 +205,29 @@ def _chi2_999(dof: int) -> float:
     return _CHI2_CACHE[dof]
 
 
-def combine(blocks: list[BlockEstimate]) -> PointEstimate:
-    """Mean of equal-length block estimates, with uncertainty from residual and scatter."""
-    b = len(blocks)
-    z_all = np.stack([e.z for e in blocks])             # (B, C, H)
+def combine(blocks) -> PointEstimate:
+    """Mean of equal-length block estimates, with uncertainty from residual and scatter.
+
+    ``blocks`` is a list of single-block estimates or one estimate with a block axis
+    (from :meth:`Demodulator.blocks`).
+    """
+    if isinstance(blocks, BlockEstimate):
+        z_all, dc_all, ss_all = blocks.z, blocks.dc, blocks.residual_ss
+        dof1, unit_u = blocks.dof, blocks.unit_u
+    else:
+        z_all = np.stack([e.z for e in blocks])         # (B, C, H)
+        dc_all = np.stack([e.dc for e in blocks])
+        ss_all = np.stack([e.residual_ss for e in blocks])
+        dof1, unit_u = blocks[0].dof, blocks[0].unit_u
+    b = z_all.shape[0]
     z = z_all.mean(axis=0)
-    dc = np.mean([e.dc for e in blocks], axis=0)
-    dof = sum(e.dof for e in blocks)
+    dc = dc_all.mean(axis=0)
+    dof = dof1 * b
     if dof > 0:
-        sigma = np.sqrt(np.sum([e.residual_ss for e in blocks], axis=0) / dof)
+        sigma = np.sqrt(ss_all.sum(axis=0) / dof)
     else:
         sigma = np.full(dc.shape, np.nan)
-    u_noise = sigma[:, None] * blocks[0].unit_u[None, :] / np.sqrt(b)
+    u_noise = sigma[:, None] * unit_u[None, :] / np.sqrt(b)
     if b >= 2:
         dev = np.abs(z_all - z) ** 2
         u_scatter = np.sqrt(dev.sum(axis=0) / (b * (b - 1)))

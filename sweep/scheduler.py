@@ -25,7 +25,7 @@ from sinelab.data.frf import FRFPoint, ResponseSpec
 from sinelab.instruments.base import Instrument
 
 from . import steady
-from .demod import Demodulator, combine
+from .demod import BlockEstimate, Demodulator, combine
 from .plan import PointPlan, SweepPlan, ramp_blocks_for
 
 
@@ -144,34 +144,44 @@ class Engine:
         fs = self.instrument.sample_rate_hz
         dem = Demodulator(p.frequency_hz, fs, p.block_samples, p.harmonics_valid)
         flags = dict.fromkeys(self.flag_names, False)
-        history: list[np.ndarray] = []
-        ests = []
         tol = plan.settling.tolerance
         nb = p.integration_blocks
         first_check = p.settle_blocks_min + nb
         last = (p.settle_blocks_max if plan.settling.mode == "adaptive"
                 else p.settle_blocks_min) + nb
+        z_rows: list[np.ndarray] = []   # per block (C, H)
+        dc_rows: list[np.ndarray] = []
+        ss_rows: list[np.ndarray] = []
+        chunk = first_check
         while True:
-            phase = self.theta
-            rec = self._play(plan.excitation_channel, dem.excitation(p.amplitude, phase))
-            self.theta = (phase + dem.step) % (2.0 * np.pi)
+            # play `chunk` blocks in one call and demodulate them together
+            phases = (self.theta + dem.step * np.arange(chunk)) % (2.0 * np.pi)
+            rec = self._play(plan.excitation_channel, dem.excitation_blocks(p.amplitude, phases))
+            self.theta = (self.theta + dem.step * chunk) % (2.0 * np.pi)
             for k, v in rec.flags.items():
                 if v:
                     flags[k] = True
-            est = dem.block(np.vstack([rec.data[c] for c in self.channels]), phase)
-            history.append(est.z[:, 0])
-            ests.append(est)
-            del ests[:-nb]
-            m = len(history)
-            if m < first_check:
-                continue
-            u_res = np.median([e.u for e in ests], axis=0)
+            data = np.stack([rec.data[c] for c in self.channels]).reshape(
+                len(self.channels), chunk, p.block_samples)
+            est = dem.blocks(data, phases)
+            z_rows.extend(est.z)
+            dc_rows.extend(est.dc)
+            ss_rows.extend(est.residual_ss)
+            m = len(z_rows)
+            ests = BlockEstimate(z=np.stack(z_rows[-nb:]), dc=np.stack(dc_rows[-nb:]),
+                                 residual_ss=np.stack(ss_rows[-nb:]), dof=est.dof,
+                                 unit_u=est.unit_u)
+            with np.errstate(invalid="ignore"):
+                u_res = np.median(np.sqrt(ests.residual_ss / est.dof), axis=0) * est.unit_u[0] \
+                    if est.dof > 0 else np.full(len(self.channels), np.nan)
             # the first block of a point also holds the non-modal part of the step
             # (delay lines, feedthrough): leave it out of the transient fit
-            settled, transient = steady.check(np.array(history[1:]), nb, u_res, tol)
+            history = np.stack([z[:, 0] for z in z_rows[1:]])
+            settled, transient = steady.check(history, nb, u_res, tol)
             if settled or m >= last:
                 break
-        settle = len(history) - nb
+            chunk = 1
+        settle = m - nb
         pe = combine(ests)
 
         n_orders = plan.integration.harmonics + 1

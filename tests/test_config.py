@@ -56,7 +56,8 @@ def test_shipped_example_parses_to_its_toml(name):
     assert cfg.description == t.get("description", "")
     assert cfg.source == text
     assert cfg.instrument == t["instrument"]
-    assert cfg.sample_rate_hz == t["instrument"]["sample_rate_hz"]
+    # the CD drive takes its sample rate from its parameter set (90 kHz)
+    assert cfg.sample_rate_hz == t["instrument"].get("sample_rate_hz", 90_000.0)
     assert cfg.excitation_channel == t["excitation"]["channel"]
     assert cfg.amplitude == t["excitation"]["amplitude"]
 
@@ -100,7 +101,9 @@ def test_shipped_example_parses_to_its_toml(name):
 
     with open_instrument(cfg.instrument) as inst:  # the instrument keys are valid too
         assert inst.sample_rate_hz == cfg.sample_rate_hz
-        assert [c.name for c in inst.channels] == ["x", "y"]
+        expected = {"sim:lti": ["x", "y"],
+                    "sim:cd-drive": ["i", "e", "o", "u", "y", "phi_in", "phi_out"]}
+        assert [c.name for c in inst.channels] == expected[inst.kind]
 
 
 def test_shipped_path_refuses_a_missing_file():
@@ -253,7 +256,7 @@ BAD_CASES = [
     ("above-full-scale", [("sample_rate_hz = 8000.0", "sample_rate_hz = 8000.0\nfull_scale = 0.5")],
      "run", ["excitation.amplitude", "1 V", "full scale 0.5"]),
     ("unknown-kind", [('kind = "sim:lti"', 'kind = "sim:nope"')],
-     "instrument", ["instrument.kind", "'sim:nope'", "'sim:lti'"]),
+     "load", ["instrument.kind", "'sim:nope'", "'sim:lti'"]),
     ("unstable-system", [("denominator = [1.0, 628.3185307179587]", "denominator = [1.0, -628.3]")],
      "instrument", ["instrument.denominator", "628.3", "stable"]),
 ]

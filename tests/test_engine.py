@@ -178,18 +178,6 @@ def test_harmonics_of_a_polynomial_through_the_engine():
         assert p.settled
 
 
-def seq_points(sink, plans):
-    """Blocks played for the points themselves, ramp-in included (not the ramp-out)."""
-    seq = []
-    for plan in plans:
-        for k, p in enumerate(plan.points):
-            n = sink.points[plan.name][k].settle_blocks + p.integration_blocks
-            if plan is plans[0] and k == 0:
-                n += plan.ramp_blocks
-            seq += [p] * n
-    return seq
-
-
 def test_excitation_is_phase_continuous_and_ramped():
     inst = Polynomial(0.0, 0.0)
     freqs = np.array([50.0, 61.7, 200.0, 1234.5])
@@ -200,30 +188,34 @@ def test_excitation_is_phase_continuous_and_ramped():
     sink, _ = run(inst, plans)
     assert list(sink.points) == ["p-up", "p-down"]
     assert [p.frequency_hz for p in sink.points["p-down"]] == list(freqs[::-1])
-    # block frequencies in play order: ramp-in at the first point, then every point
-    # (settle + integration blocks), then the ramp-out at the last one
-    blocks = inst.blocks
-    seq = seq_points(sink, plans)
-    assert len(seq) < len(blocks)  # a ramp-out follows
-    seq += [plans[-1].points[-1]] * (len(blocks) - len(seq))
-    assert len(seq) == len(blocks)
-    # recover each block's starting phase by a least-squares fit in its local time
-    expected = 0.0
-    ramp_in, ramp_out = plans[0].ramp_blocks, len(blocks) - len(seq_points(sink, plans))
-    for i, (p, x) in enumerate(zip(seq, blocks)):
+    played = np.concatenate(inst.blocks)
+    # cut what was played into blocks: the ramp-in (blocks of the first point), every
+    # point's settling and integration blocks, then the ramp-out (of the last point)
+    first, last = plans[0].points[0], plans[-1].points[-1]
+    cuts = [(first, "ramp")] * plans[0].ramp_blocks
+    for plan in plans:
+        for p, measured in zip(plan.points, sink.points[plan.name]):
+            cuts += [(p, "point")] * (measured.settle_blocks + p.integration_blocks)
+    n_cut = sum(p.block_samples for p, _ in cuts)
+    n_out = (played.size - n_cut) // last.block_samples
+    assert n_out * last.block_samples == played.size - n_cut and n_out > 0
+    cuts += [(last, "ramp")] * n_out
+    expected, pos = 0.0, 0
+    for p, what in cuts:
+        x = played[pos:pos + p.block_samples]
+        pos += p.block_samples
         dem = Demodulator(p.frequency_hz, FS, x.size, 1)
         # local fit: x = Im(Z exp(j w n)); starting phase = arg Z
         w = x @ dem.basis.T @ dem.ginv
         zloc = w[1] + 1j * w[2]
-        ramping = i < ramp_in or i >= len(blocks) - ramp_out
-        if not ramping:
+        if what == "point":
             assert abs(zloc) == pytest.approx(1.0, abs=1e-9)
             d = (np.angle(zloc) - expected + np.pi) % (2 * np.pi) - np.pi
             assert abs(d) < 1e-6, f"phase jump of {d:.3g} rad at {p.frequency_hz} Hz"
         expected = (expected + dem.step) % (2 * np.pi)
     # ramp: starts from zero, ends at zero
-    assert abs(blocks[0][0]) < 1e-12 and abs(blocks[0][1]) < 1e-3
-    assert np.max(np.abs(blocks[-1][-5:])) < 1e-2
+    assert abs(played[0]) < 1e-12 and abs(played[1]) < 1e-3
+    assert np.max(np.abs(played[-5:])) < 1e-2
 
 
 def test_signed_response_and_units():
