@@ -422,7 +422,9 @@ def loop_from_config(config: Mapping[str, Any]) -> LoopInstrument:
         kind = "sim:loop"
         sample_rate_hz = 90000.0
         inputs = ["i"]
-        record = ["i", "e", "o", "u", "y"]      # default: every signal
+        record = ["i", "e", "o", "u", "y"]      # default: every signal; or a table
+                                                # channel = "signal" to alias signals
+        gates = ["e"]                           # signals a scenario may mask (black dot)
         seed = 0
         [instrument.units]
         i = "N"
@@ -509,13 +511,60 @@ def loop_from_config(config: Mapping[str, Any]) -> LoopInstrument:
         av.finish()
     record_raw = sec.raw("record", None)
     record: tuple[tuple[str, str], ...] = ()
-    if record_raw is not None:
-        if not (isinstance(record_raw, list) and all(isinstance(s, str) for s in record_raw)):
-            raise ConfigError(f"instrument.record = {record_raw!r}: must be a list of signal names")
+    if isinstance(record_raw, list) and all(isinstance(s, str) for s in record_raw):
         record = tuple((s, s) for s in record_raw)
+    elif isinstance(record_raw, Mapping) and all(isinstance(v, str) for v in record_raw.values()):
+        record = tuple((str(k), v) for k, v in record_raw.items())
+    elif record_raw is not None:
+        raise ConfigError(f"instrument.record = {record_raw!r}: must be a list of signal names "
+                          "or a table channel = \"signal\"")
+    gates = sec.raw("gates", [])
+    if not (isinstance(gates, list) and all(isinstance(g, str) for g in gates)):
+        raise ConfigError(f"instrument.gates = {gates!r}: must be a list of signal names")
     full_scale = sec.raw("full_scale", {})
     sec.finish()
     loop = Loop(name="sim:loop", inputs=tuple(inputs), blocks=tuple(blocks),
                 junctions=tuple(junctions), nonlinearity=nle, noise=noise, limits=tuple(limits),
-                alarms=tuple(alarms), units=dict(units), record=record)
+                alarms=tuple(alarms), units=dict(units), record=record, gates=tuple(gates))
     return LoopInstrument(loop, fs, seed=seed, full_scale=full_scale)
+
+
+def loop_config(loop: Loop, sample_rate_hz: float, seed: int = 0) -> dict[str, Any]:
+    """The ``[instrument]`` table of ``kind = "sim:loop"`` that describes ``loop``
+    (the inverse of :func:`loop_from_config`; numbers are written exactly)."""
+    nle = loop.nonlinearity
+    table: dict[str, Any] = {
+        "kind": "sim:loop",
+        "sample_rate_hz": float(sample_rate_hz),
+        "inputs": list(loop.inputs),
+        "seed": int(seed),
+        "units": dict(loop.units),
+        "blocks": [],
+        "junctions": [{"output": j.output, "terms": {s: float(c) for s, c in j.terms}}
+                     for j in loop.junctions],
+    }
+    for b in loop.blocks:
+        tb = {"name": b.name, "input": b.input, "output": b.output,
+              "numerator": [float(v) for v in b.tf.numerator],
+              "denominator": [float(v) for v in b.tf.denominator],
+              "delay_s": float(b.tf.delay_s), "discretisation": b.method}
+        if b.prewarp_hz is not None:
+            tb["prewarp_hz"] = float(b.prewarp_hz)
+        table["blocks"].append(tb)
+    if nle is not None:
+        d = nle.nonlinearity.describe()
+        table["nonlinearity"] = {"input": nle.input, "output": nle.output,
+                                 **{k: (float(v) if isinstance(v, (int, float)) else v)
+                                    for k, v in d.items()}}
+    if any(v > 0 for v in loop.noise.values()):
+        table["noise"] = {k: float(v) for k, v in loop.noise.items()}
+    if loop.limits:
+        table["limits"] = {x.signal: {"limit": float(x.limit), "flag": x.flag} for x in loop.limits}
+    if loop.alarms:
+        table["alarms"] = {a.flag: {"signal": a.signal, "threshold": float(a.threshold)}
+                           for a in loop.alarms}
+    if loop.record:
+        table["record"] = {ch: sig for ch, sig in loop.record}
+    if loop.gates:
+        table["gates"] = list(loop.gates)
+    return table

@@ -102,7 +102,8 @@ def test_shipped_example_parses_to_its_toml(name):
     with open_instrument(cfg.instrument) as inst:  # the instrument keys are valid too
         assert inst.sample_rate_hz == cfg.sample_rate_hz
         expected = {"sim:lti": ["x", "y"],
-                    "sim:cd-drive": ["i", "e", "o", "u", "y", "phi_in", "phi_out"]}
+                    "sim:cd-drive": ["i", "e", "o", "u", "y", "phi_in", "phi_out"],
+                    "sim:loop": ["i", "e", "o", "u", "y", "phi_in", "phi_out"]}
         assert [c.name for c in inst.channels] == expected[inst.kind]
 
 
