@@ -78,10 +78,14 @@ class Record:
         Events during the block that make a measurement point suspect (``"track_loss"``,
         ``"saturated"``, ``"clipped"``, ``"overflow"``). A flag raised in any block of a
         point is recorded for that point.
+    matrix : ndarray, shape (len(channels), n), optional
+        The same samples as one array in the order of the instrument's ``channels``
+        (``data`` holds its rows), so consumers can skip stacking them.
     """
 
     data: Mapping[str, np.ndarray]
     flags: Mapping[str, bool] = field(default_factory=dict)
+    matrix: np.ndarray | None = None
 
 
 @runtime_checkable

@@ -150,7 +150,9 @@ class Program:
     discrete-time model of what is simulated (for predictions).
     """
 
-    def __init__(self, loop: Loop, sample_rate_hz: float):
+    def __init__(self, loop: Loop, sample_rate_hz: float, generated: bool = True):
+        #: run the loop-specific generated kernel (fast) rather than the generic one
+        self.generated = bool(generated)
         self.loop = loop
         self.sample_rate_hz = float(sample_rate_hz)
         prod = loop.producers()
@@ -313,9 +315,23 @@ class Program:
         rec : ndarray, shape (n_record, N)
         limit_hits, alarm_hits : dict of flag -> samples in this block
         """
+        n = excitation.shape[1]
+        if self.generated:
+            from .codegen import run_generated
+
+            if gate is not None and gate.shape != (len(self.loop.gates), n):
+                raise ValueError(f"gate must have shape {(len(self.loop.gates), n)}")
+            rec = np.empty((len(self.rec_sig), n))
+            lim0 = self.limit_count.copy()
+            al0 = self.alarm_count.copy()
+            try:
+                run_generated(self, excitation, noise, gate, rec)
+                return rec, self._hits(lim0, al0)
+            except OSError:
+                # no writable kernel cache: the generic kernel computes the same samples
+                self.generated = False
         from .simulator import loop_run
 
-        n = excitation.shape[1]
         ops = self.ops
         if gate is None:
             ops, gate = self.ops_ungated, np.empty((0, 0))
@@ -332,12 +348,15 @@ class Program:
                  self.in_sig, excitation, noise, gate,
                  self.alarm_sig, self.alarm_thr, self.alarm_count,
                  self.upd_blocks, self.rec_sig, rec)
+        return rec, self._hits(lim0, al0)
+
+    def _hits(self, lim0, al0) -> dict[str, int]:
         hits = {}
         for flag, sigs in self.limit_flags.items():
             hits[flag] = int(sum(self.limit_count[i] - lim0[i] for i in sigs))
         for flag, a in zip(self.alarm_flags, range(len(self.alarm_flags))):
             hits[flag] = hits.get(flag, 0) + int(self.alarm_count[a] - al0[a])
-        return rec, hits
+        return hits
 
 
 class LoopInstrument(InstrumentBase):
@@ -368,24 +387,34 @@ class LoopInstrument(InstrumentBase):
     def reset(self) -> None:
         self.program.reset()
         self._rng = np.random.default_rng(self.seed)
+        self._noise_buf = np.empty((len(self.program.noise_signals), 0))
         self.samples = 0
 
     def run(self, excitation: Mapping[str, np.ndarray], gate: np.ndarray | None = None) -> Record:
         n = self._check_block(excitation)
-        exc = np.zeros((len(self.loop.inputs), n))
-        for j, sig in enumerate(self.loop.inputs):
-            if sig in excitation:
-                exc[j] = excitation[sig]
+        inputs = self.loop.inputs
+        if len(inputs) == 1 and inputs[0] in excitation:
+            exc = np.ascontiguousarray(excitation[inputs[0]], dtype=float).reshape(1, n)
+        else:
+            exc = np.zeros((len(inputs), n))
+            for j, sig in enumerate(inputs):
+                if sig in excitation:
+                    exc[j] = excitation[sig]
         prog = self.program
-        if prog.noise_signals:
-            noise = self._rng.standard_normal((len(prog.noise_signals), n))
+        k = len(prog.noise_signals)
+        if k:
+            # one reused buffer: fresh pages for every block cost as much as the draws
+            if self._noise_buf.shape[1] < n:
+                self._noise_buf = np.empty((k, max(n, 2 * self._noise_buf.shape[1])))
+            noise = self._noise_buf[:, :n]
+            self._rng.standard_normal(out=noise)
             noise *= prog.noise_rms[:, None]
         else:
             noise = np.zeros((0, n))
         rec, hits = prog.run(exc, noise, gate)
         self.samples += n
         data = {ch: rec[i] for i, (ch, _) in enumerate(prog.record)}
-        return Record(data, {k: v > 0 for k, v in hits.items()})
+        return Record(data, {k: v > 0 for k, v in hits.items()}, matrix=rec)
 
     def describe(self) -> dict[str, Any]:
         loop = self.loop

@@ -46,7 +46,7 @@ def ss_siso_run(phi, g0, g1, c, d0, d1, x, u0, u1, y):  # pragma: no cover - com
             x[i] = xn[i]
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True)
 def loop_run(n, ops, s,
              sos, zst, blk_sec0, blk_nsec, blk_in, blk_delay, dbuf, blk_d0, dptr,
              term0, nterm, term_sig, term_coef,

@@ -82,9 +82,17 @@ class Demodulator:
         self.n = int(block_samples)
         n = np.arange(self.n)
         omega = 2.0 * np.pi * frequency_hz / sample_rate_hz
-        k = np.arange(1, self.h + 1)[:, None]
         theta = omega * n
-        self.basis = np.vstack((np.ones((1, self.n)), np.sin(k * theta), np.cos(k * theta)))
+        self.basis = np.empty((1 + 2 * self.h, self.n))
+        self.basis[0] = 1.0
+        # order k from order 1 by complex multiplication: one sin and cos for all orders
+        e1 = np.cos(theta) + 1j * np.sin(theta)
+        ek = e1
+        for k in range(1, self.h + 1):
+            if k > 1:
+                ek = ek * e1
+            self.basis[k] = ek.imag
+            self.basis[self.h + k] = ek.real
         gram = self.basis @ self.basis.T
         self.ginv = np.linalg.inv(gram)
         d = np.diag(self.ginv)
@@ -199,9 +207,10 @@ _CHI2_CACHE: dict[int, float] = {}
 
 def _chi2_999(dof: int) -> float:
     if dof not in _CHI2_CACHE:
-        from scipy.stats import chi2
+        # chi2.ppf(p, k) = 2 gammaincinv(k/2, p); scipy.special imports far faster than stats
+        from scipy.special import gammaincinv
 
-        _CHI2_CACHE[dof] = float(chi2.ppf(0.999, dof))
+        _CHI2_CACHE[dof] = float(2.0 * gammaincinv(dof / 2.0, 0.999))
     return _CHI2_CACHE[dof]
 
 

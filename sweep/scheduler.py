@@ -161,8 +161,9 @@ class Engine:
             for k, v in rec.flags.items():
                 if v:
                     flags[k] = True
-            data = np.stack([rec.data[c] for c in self.channels]).reshape(
-                len(self.channels), chunk, p.block_samples)
+            data = rec.matrix if rec.matrix is not None else np.stack(
+                [rec.data[c] for c in self.channels])
+            data = data.reshape(len(self.channels), chunk, p.block_samples)
             est = dem.blocks(data, phases)
             z_rows.extend(est.z)
             dc_rows.extend(est.dc)

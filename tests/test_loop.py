@@ -198,3 +198,24 @@ def test_sim_loop_config_errors_are_one_line():
         open_instrument(dict(base, colour="red"))
     with pytest.raises(ConfigError, match="instrument.nonlinearity.kind"):
         open_instrument(dict(base, nonlinearity=dict(base["nonlinearity"], kind="cubic")))
+
+
+@pytest.mark.parametrize("cfg, gated", [
+    ({"kind": "sim:cd-drive", "noise_rms": 1e-9, "seed": 2}, False),
+    ({"kind": "sim:cd-drive", "delta": 5e-8, "o_sat": 0.01}, True),
+])
+def test_generated_kernel_equals_the_generic_kernel(cfg, gated, rng):
+    """The loop-specific generated kernel computes the generic kernel's samples, bit for
+    bit, flags and the state carried into the next block included."""
+    fast, slow = open_instrument(cfg), open_instrument(cfg)
+    slow.program.generated = False
+    x = 0.05 * np.sin(2 * np.pi * 60 * np.arange(6000) / 90000) + 1e-3 * rng.standard_normal(6000)
+    gate = np.ones((1, 3000))
+    gate[0, 1000:1050] = 0.0
+    for part in (x[:3000], x[3000:]):
+        kw = {"gate": gate} if gated else {}
+        a, b = fast.run({"i": part}, **kw), slow.run({"i": part}, **kw)
+        for ch in a.data:
+            np.testing.assert_array_equal(a.data[ch], b.data[ch])
+        assert a.flags == b.flags
+    assert fast.program.generated and not slow.program.generated
