@@ -319,8 +319,10 @@ def _point(index, f, amp, fs, settling: Settling, integration: Integration) -> P
     blocks = _ceil(total_periods / ppb)
     n = int(round(ppb * fs / f))
     settle_min = _ceil(max(settling.periods, settling.min_s * f) / ppb)
-    # the steady-state check needs CHECK_BLOCKS block estimates in all
-    settle_min = max(settle_min, CHECK_BLOCKS - blocks)
+    # the steady-state check needs CHECK_BLOCKS block estimates in all, and the first
+    # block after a frequency step (which holds the step's non-modal part, see
+    # sinelab.sweep.steady) is never integrated
+    settle_min = max(settle_min, CHECK_BLOCKS - blocks, 1)
     if settling.mode == "fixed":
         settle_max = settle_min
     else:
