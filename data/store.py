@@ -4,6 +4,7 @@ Layout, format version 1 (every quantity carries a ``units`` attribute)::
 
     /                               format = "sinelab", format_version = 1, created_utc
     /sweeps/<name>/                 one group per sweep (an up-down run writes two)
+    /simulations/<name>/            time series: see sinelab.data.timeseries
         attrs: kind ("measurement" | "prediction"), status ("partial" | "complete"),
                direction, points_planned, points_written, sample_rate_hz,
                excitation_channel, harmonic_orders, software_version, host, started_utc,
@@ -146,7 +147,8 @@ class Store:
             self.file.flush()
         else:
             fmt = self.file.attrs.get("format")
-            if fmt != FORMAT or "sweeps" not in self.file:
+            # a file holds sweeps, simulations (sinelab.data.timeseries) or both
+            if fmt != FORMAT or not ("sweeps" in self.file or "simulations" in self.file):
                 self.file.close()
                 raise StoreError(f"{self.path}: not a sinelab file (no format = 'sinelab')")
             version = int(self.file.attrs.get("format_version", 0))
@@ -171,12 +173,17 @@ class Store:
     # -- reading -----------------------------------------------------------------------
     def names(self) -> list[str]:
         """Sweep names in creation order."""
+        if "sweeps" not in self.file:
+            return []
         g = self.file["sweeps"]
         return sorted(g, key=lambda n: g[n].attrs.get("created_index", 0))
 
     def read(self, name: str | None = None) -> FRFDataset:
         """One sweep; ``name`` may be omitted when the file holds exactly one."""
         names = self.names()
+        if not names:
+            raise StoreError(f"{self.path}: holds no sweeps (only simulations?); "
+                             "`sweep show` lists what it holds")
         if name is None:
             if len(names) != 1:
                 raise StoreError(
@@ -219,7 +226,7 @@ class Store:
     def create_sweep(self, name: str, layout: SweepLayout, *, points_planned: int,
                      attrs: Mapping[str, Any]) -> "SweepWriter":
         """Create an empty sweep group (status ``partial``) and return its writer."""
-        sweeps = self.file["sweeps"]
+        sweeps = self.file.require_group("sweeps")
         if name in sweeps:
             raise StoreError(f"{self.path}: a sweep named {name!r} exists already")
         g = sweeps.create_group(name)

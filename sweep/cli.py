@@ -35,7 +35,8 @@ def main() -> None:
 
     Measure with `sweep run CONFIG.toml -o OUT.h5`, inspect with `sweep show`, `sweep
     plot` and `sweep export`; `sweep plan` prints a plan without measuring; `sweep demo`
-    runs the whole chain on the built-in simulated system.
+    runs the whole chain on the built-in simulated system; `sweep simulate` runs a
+    time-domain scenario (sine, shock, black dot) on a simulator.
     """
 
 
@@ -168,15 +169,19 @@ def plan(config, points):
 @main.command()
 @click.argument("file")
 def show(file):
-    """List the sweeps in FILE with a one-line summary each."""
+    """List the sweeps and simulations in FILE with a one-line summary each."""
     from sinelab.data.store import Store
+    from sinelab.data.timeseries import simulation_summaries
 
     with Store(file, "r") as s:
         rows = s.summaries()
-    if not rows:
+        sims = simulation_summaries(s.file)
+    if not rows and not sims:
         click.echo(f"{file}: no sweeps")
     for d in rows:
         click.echo(_summary_line(d))
+    for d in sims:
+        click.echo(_simulation_line(d))
 
 
 @main.command()
@@ -244,9 +249,55 @@ def plot(file, sweeps, responses, output):
 
     with Store(file, "r") as s:
         names = list(sweeps) or s.names()
+        if not names:
+            s.read()  # raises: the file holds no sweeps
         datasets = [s.read(n) for n in names]
     n = save_bode(datasets, output, responses=list(responses) or None, write=_write_atomic)
     click.echo(f"wrote {output}: {n} curves")
+
+
+@main.command("simulate")
+@click.argument("config")
+@click.option("-o", "--output", required=True, help="HDF5 file to write (.h5).")
+@click.option("--plot", "plot_path", default=None,
+              help="Image of the time series (.png, .svg, .pdf; default: OUTPUT with .png).")
+@click.option("--append", is_flag=True, help="Add the simulation to an existing sinelab file.")
+@click.option("--force", is_flag=True, help="Replace an existing output file.")
+def simulate_command(config, output, plot_path, append, force):
+    """Run the time-domain scenario of CONFIG (TOML: sine, shock, black-dot) into OUTPUT."""
+    from pathlib import Path
+
+    from sinelab.data.errors import ConfigError
+    from sinelab.data.timeseries import check_simulation_target, write_simulation
+    from sinelab.identify.plots import image_format, save_time_series
+
+    from .simulate import load_simulation_config, simulate
+
+    if append and force:
+        raise click.UsageError("--append and --force exclude each other")
+    cfg = load_simulation_config(config)
+    png = Path(plot_path) if plot_path is not None else Path(output).with_suffix(".png")
+    image_format(png, "--plot")
+    if png.resolve() == Path(output).resolve():
+        raise ConfigError(f"--plot {png}: is the HDF5 output; choose another file")
+    if not png.parent.is_dir():
+        raise ConfigError(f"--plot {png}: folder {png.parent} does not exist")
+    check_simulation_target(output, cfg.name, append=append, overwrite=force)
+    ts = simulate(cfg)
+    write_simulation(output, ts, append=append, overwrite=force)
+    save_time_series(ts, png, write=_write_atomic)
+    fired = ts.first_flagged_s()
+    flags = ", ".join(f"{k} from {v * 1e3:.4g} ms" for k, v in fired.items()) or "none"
+    click.echo(f"wrote simulation {ts.name} ({cfg.scenario.kind}, {ts.duration_s:.4g} s, "
+               f"{len(ts)} samples at {ts.sample_rate_hz:g} Hz; channels "
+               f"{', '.join(ts.channels)}) to {output} and {png}; flags: {flags}")
+
+
+def _simulation_line(d: dict) -> str:
+    fired = ", ".join(f"{k} (from {v * 1e3:.4g} ms)" for k, v in d["flags_fired"].items())
+    return (f"{d['name']:<24} {d['kind']:<11} {d['scenario_kind']:<9} {d['duration_s']:.4g} s "
+            f"({d['samples']} samples at {d['sample_rate_hz']:g} Hz)  channels: "
+            f"{', '.join(d['channels']) or '-'}  flags: {fired or 'none'}  {d['created_utc']}")
 
 
 @main.command()

@@ -122,7 +122,7 @@ def config_from_table(table: Mapping[str, Any], *, source: str = "",
     """Validate a config given as nested mappings (as parsed from TOML)."""
     top = Section(table, "")
     name = top.string("name")
-    if not _NAME.match(name):
+    if not _NAME.match(name) or set(name) == {"."}:
         raise ConfigError(f"name = {name!r}: use letters, digits, '_', '.' and '-' only")
     description = top.string("description", "")
     inst = top.raw("instrument")

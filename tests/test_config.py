@@ -28,8 +28,10 @@ from sinelab.sweep.measure import run_config
 # the shipped examples
 # --------------------------------------------------------------------------------------
 
+# sweep configs only: a config with a [scenario] table is a time-domain simulation
+# (sweep simulate; tested in test_simulate.py)
 EXAMPLES = sorted(p.name for p in resources.files("sinelab.data").joinpath("examples").iterdir()
-                  if p.name.endswith(".toml"))
+                  if p.name.endswith(".toml") and "scenario" not in tomllib.loads(p.read_text()))
 
 #: defaults documented in the module docstring of sinelab.sweep.config
 DEFAULTS = {

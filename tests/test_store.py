@@ -612,7 +612,7 @@ def test_read_without_name_needs_a_single_sweep(tmp_path, rng):
     path = tmp_path / "two.h5"
     with Store(path, "w") as s:
         assert s.names() == []
-        with pytest.raises(StoreError, match="holds 0 sweeps"):
+        with pytest.raises(StoreError, match="holds no sweeps"):
             s.read()
         for name in ("first", "second"):
             w = s.create_sweep(name, layout(0), points_planned=1, attrs={})
