@@ -153,7 +153,7 @@ def sweep_speed(repeats: int):
 
 
 def equal_accuracy(integration_periods=20, adaptive_min_periods=5.0, tolerance=1e-4,
-                   cases=None):
+                   cases=None, judged=("C", "OL", "PS")):
     """Worst-point settling error and excitation time: adaptive vs the shortest fixed
     schedule that reaches the same worst-point error (noise-free).
 
@@ -190,8 +190,8 @@ def equal_accuracy(integration_periods=20, adaptive_min_periods=5.0, tolerance=1
                                      amplitude=point.amplitude, integration=integ,
                                      settling=Settling(mode="fixed", periods=500))
             ref = twin.measure_point(ref_plan, ref_plan.points[0])
-            self.errors.append(max(abs(point.response[r.name] / ref.response[r.name] - 1)
-                                   for r in resp))
+            self.errors.append(max(abs(point.response[r] / ref.response[r] - 1)
+                                   for r in judged))
 
         def end(self, plan, status):
             pass
@@ -244,7 +244,13 @@ def main():
         print("3. equal accuracy: adaptive vs the shortest fixed schedule with the same worst error")
         print("   (integration 10 periods for both; adaptive with tolerance 1e-4 and no minimum "
               "settling beyond the first block; fixed schedules of 1..500 settle periods)")
-        for label, t_a, err_a, best in equal_accuracy(10, 0.0, 1e-4):
+        rows = list(equal_accuracy(10, 0.0, 1e-4))
+        print("   judged on C, PS (OL = -o/u divides by u = o + i, which nearly cancels where the "
+              "loop gain is high: it amplifies the drive's tiny quasi-periodic wandering)")
+        rows += [(label + ", C and PS only", *rest) for label, *rest in equal_accuracy(
+            10, 0.0, 1e-4, judged=("C", "PS"),
+            cases=(("nominal (alpha 10, delta 20 nm)", {"alpha": 10.0, "delta": 2e-8}),))]
+        for label, t_a, err_a, best in rows:
             if best is None:
                 print(f"   {label}: adaptive {t_a:.2f} s, worst error {err_a:.1e}; no fixed schedule up to 500 periods reaches it")
             else:
