@@ -160,3 +160,40 @@ def check_numbers(name: str, value: Any, *, unit: str = "", min_len: int = 1, **
     for i, v in enumerate(value):
         out.append(float(check_number(f"{name}[{i}]", v, unit=unit, **bounds)))
     return out
+
+
+_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
+
+
+def check_name(name: str, key: str = "name") -> str:
+    """A name usable as an HDF5 group: letters, digits, ``_ . -``, not ``.`` or ``..``."""
+    if not name or not set(name) <= _NAME_CHARS or set(name) == {"."}:
+        raise ConfigError(f"{key} = {name!r}: use letters, digits, '_', '.' and '-' only "
+                          "(and not '.' or '..')")
+    return name
+
+
+def read_toml(path) -> tuple[dict, str]:
+    """Parse a TOML file; return the table and its text. One-line errors for a missing or
+    unreadable file, text that is not UTF-8, and TOML syntax."""
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such config file") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not a UTF-8 text (TOML) file (byte {exc.start})") from None
+    return parse_toml(text, p), text
+
+
+def parse_toml(text: str, path=None) -> dict:
+    import tomllib
+
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path or 'config'}: not valid TOML ({exc})") from None

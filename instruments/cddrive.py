@@ -26,7 +26,6 @@ and output ``phi_in`` (= e as the dead zone sees it) and ``phi_out``.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from pathlib import Path
 from typing import Any, Mapping

@@ -19,8 +19,6 @@ A config has these tables (every key is checked; unknown keys are errors)::
 from __future__ import annotations
 
 import json
-import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -29,11 +27,10 @@ import numpy as np
 
 from sinelab.data.errors import ConfigError
 from sinelab.data.frf import ResponseSpec, parse_responses
-from sinelab.data.validate import Section
+from sinelab.data.validate import Section, check_name, parse_toml, read_toml
 
 from .plan import Integration, Ramp, Settling, SweepPlan, frequency_grid, make_plans
 
-_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 TOP_LEVEL = ("name", "description", "instrument", "excitation", "frequencies", "settling",
              "integration", "responses")
 
@@ -97,24 +94,12 @@ def load_config(path) -> SweepConfig:
     ConfigError
         Missing file, TOML syntax error, or any bad key; the message names it.
     """
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such config file") from None
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{p}: not a UTF-8 text (TOML) file (byte {exc.start})") from None
-    return parse_config(text, path=p)
+    table, text = read_toml(path)
+    return config_from_table(table, source=text, path=Path(path))
 
 
 def parse_config(text: str, *, path: Path | None = None) -> SweepConfig:
-    try:
-        table = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path or 'config'}: not valid TOML ({exc})") from None
-    return config_from_table(table, source=text, path=path)
+    return config_from_table(parse_toml(text, path), source=text, path=path)
 
 
 def config_from_table(table: Mapping[str, Any], *, source: str = "",
@@ -122,8 +107,7 @@ def config_from_table(table: Mapping[str, Any], *, source: str = "",
     """Validate a config given as nested mappings (as parsed from TOML)."""
     top = Section(table, "")
     name = top.string("name")
-    if not _NAME.match(name) or set(name) == {"."}:
-        raise ConfigError(f"name = {name!r}: use letters, digits, '_', '.' and '-' only")
+    check_name(name)
     description = top.string("description", "")
     inst = top.raw("instrument")
     if not isinstance(inst, Mapping):

@@ -39,8 +39,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import re
-import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -48,9 +46,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from sinelab.data.errors import ConfigError
-from sinelab.data.validate import Section, check_number
+from sinelab.data.validate import Section, check_name, parse_toml, read_toml, check_number
 
-_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 KINDS = ("sine", "shock", "black-dot")
 #: samples per run() call; flags are refined to single samples where one fired
 BLOCK_SAMPLES = 1024
@@ -322,24 +319,12 @@ class SimulationConfig:
 
 def load_simulation_config(path) -> SimulationConfig:
     """Read and validate a TOML simulation config (errors name the key and value)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (FileNotFoundError, IsADirectoryError):
-        raise ConfigError(f"{p}: no such config file") from None
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{p}: not a UTF-8 text (TOML) file (byte {exc.start})") from None
-    return parse_simulation_config(text, path=p)
+    table, text = read_toml(path)
+    return simulation_config_from_table(table, source=text, path=Path(path))
 
 
 def parse_simulation_config(text: str, *, path: Path | None = None) -> SimulationConfig:
-    try:
-        table = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path or 'config'}: not valid TOML ({exc})") from None
-    return simulation_config_from_table(table, source=text, path=path)
+    return simulation_config_from_table(parse_toml(text, path), source=text, path=path)
 
 
 def simulation_config_from_table(table: Mapping[str, Any], *, source: str = "",
@@ -347,9 +332,7 @@ def simulation_config_from_table(table: Mapping[str, Any], *, source: str = "",
     """Validate a config given as nested mappings (as parsed from TOML)."""
     top = Section(table, "")
     name = top.string("name")
-    if not _NAME.match(name) or name in (".", ".."):
-        raise ConfigError(f"name = {name!r}: use letters, digits, '_', '.' and '-' only "
-                          "(and not '.' or '..')")
+    check_name(name)
     description = top.string("description", "")
     inst = top.raw("instrument")
     if not isinstance(inst, Mapping):

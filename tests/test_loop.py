@@ -7,12 +7,11 @@ numerical Fourier integrals, the shipped loop description of the CD drive.
 
 from __future__ import annotations
 
-import math
 import tomllib
 
 import numpy as np
 import pytest
-from scipy import integrate, signal
+from scipy import signal
 
 from sinelab.data import shipped_path
 from sinelab.data.errors import ConfigError
