@@ -120,6 +120,9 @@ class FRFPoint:
     integration_s: float
     settle_blocks: int
     flags: Mapping[str, bool]
+    #: further per-point values named in the sweep layout's ``extra`` (predictions: the
+    #: solved amplitude at the nonlinearity and the number of solutions)
+    extra: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)

@@ -100,6 +100,8 @@ class SweepLayout:
     harmonics: int
     excitation_channel: str
     excitation_unit: str
+    #: further per-point diagnostics: (name, dtype, unit), stored as diagnostics/<name>
+    extra: tuple[tuple[str, str, str], ...] = ()
 
     @property
     def units(self) -> dict[str, str]:
@@ -147,8 +149,10 @@ class Store:
             self.file.flush()
         else:
             fmt = self.file.attrs.get("format")
-            # a file holds sweeps, simulations (sinelab.data.timeseries) or both
-            if fmt != FORMAT or not ("sweeps" in self.file or "simulations" in self.file):
+            # a file holds sweeps, simulations (sinelab.data.timeseries), dropout studies
+            # (sinelab.data.dropout_store) or any mix
+            if fmt != FORMAT or not any(g in self.file
+                                        for g in ("sweeps", "simulations", "dropout")):
                 self.file.close()
                 raise StoreError(f"{self.path}: not a sinelab file (no format = 'sinelab')")
             version = int(self.file.attrs.get("format_version", 0))
@@ -301,6 +305,8 @@ class SweepWriter:
         add("diagnostics/settle_s", "f8", lambda p: p.settle_s, unit="s")
         add("diagnostics/integration_s", "f8", lambda p: p.integration_s, unit="s")
         add("diagnostics/settle_blocks", "i8", lambda p: p.settle_blocks, unit="1")
+        for name, dtype, unit in layout.extra:
+            add(f"diagnostics/{name}", dtype, lambda p, name=name: p.extra[name], unit=unit)
         group.require_group("diagnostics/flags")
         for fl in layout.flags:
             add(f"diagnostics/flags/{fl}", "?", lambda p, fl=fl: bool(p.flags.get(fl, False)))

@@ -301,6 +301,39 @@ def _simulation_line(d: dict) -> str:
 
 
 @main.command()
+@click.argument("config")
+@click.option("-o", "--output", required=True, help="HDF5 file to write the predictions to.")
+@click.option("--model", type=click.Choice(["discrete", "continuous"]), default="discrete",
+              show_default=True,
+              help="discrete: the simulator's exact blocks; continuous: the transfer functions.")
+@click.option("--suffix", default="", help="Appended to every sweep name (e.g. -pred).")
+@click.option("--append", is_flag=True, help="Add the predictions to an existing sinelab file.")
+@click.option("--force", is_flag=True, help="Replace an existing output file.")
+def predict(config, output, model, suffix, append, force):
+    """Describing-function predictions of CONFIG's sweeps, in the measurement layout."""
+    import numpy as np
+
+    from sinelab.identify.predict import run_predictions
+
+    from .config import load_config
+
+    if append and force:
+        raise click.UsageError("--append and --force exclude each other")
+    cfg = load_config(config)
+    names = run_predictions(cfg, output, model=model, append=append, overwrite=force,
+                            suffix=suffix)
+    from sinelab.data.store import Store
+
+    with Store(output, "r") as st:
+        for n in names:
+            ds = st.read(n)
+            multi = int(np.count_nonzero(ds.diagnostics["solutions"] > 1))
+            click.echo(f"predicted {n} ({model} model): {len(ds)} points"
+                       + (f", {multi} with several solutions (jumps)" if multi else ""))
+    click.echo(f"wrote {output}")
+
+
+@main.command()
 @click.option("-o", "--output-dir", default="sinelab-demo", show_default=True,
               help="Folder for demo.h5 and demo-bode.png.")
 def demo(output_dir):

@@ -1,0 +1,150 @@
+"""``sweep predict``: describing-function predictions of a sweep config.
+
+The same config as a measurement gives predictions at the same frequencies, amplitudes
+and directions, stored in the same HDF5 layout (sweep attribute ``kind = "prediction"``),
+so export, plot, compare and report treat measurements and predictions alike. Per point
+the file also holds ``diagnostics/nl_amplitude`` (the solved amplitude at the
+nonlinearity's input, in its unit) and ``diagnostics/solutions`` (how many solutions the
+amplitude balance has there: more than one marks a jump region). Where there are several,
+each sweep follows its branch the way the measurement would: the first point takes the
+smallest-amplitude solution, every next point the one closest to its predecessor, so an
+up-down config predicts the hysteresis.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from sinelab.data.errors import ConfigError
+from sinelab.data.frf import FRFPoint
+
+from .describing import follow_branch, linearise, predict_responses, solve
+
+PREDICTION_EXTRA = (("nl_amplitude", "f8", ""), ("solutions", "i8", "1"))
+
+
+def _zero_df(a):
+    return np.zeros(np.shape(a), dtype=complex)
+
+
+def loop_of(instrument):
+    """The (loop, program) an instrument simulates; sim:lti as a one-block loop."""
+    if hasattr(instrument, "loop") and hasattr(instrument, "program"):
+        return instrument.loop, instrument.program
+    if getattr(instrument, "kind", "") == "sim:lti":
+        from sinelab.instruments.loop import Block, Loop, Program
+
+        loop = Loop(name="sim:lti", inputs=("x",),
+                    blocks=(Block("H", "x", "y", instrument.tf, "zoh"),),
+                    units={"x": instrument.channels[0].unit, "y": instrument.channels[1].unit},
+                    record=(("x", "x"), ("y", "y")))
+        return loop, Program(loop, instrument.sample_rate_hz)
+    raise ConfigError(f"instrument.kind = {instrument.kind!r}: predictions need a simulated "
+                      "loop (sim:lti, sim:loop, sim:cd-drive)")
+
+
+def predict_plan(instrument, plan, responses, *, model: str = "discrete"):
+    """FRFPoints predicted for one plan (in the plan's order), and the DF solutions."""
+    loop, program = loop_of(instrument)
+    f = plan.frequency_hz
+    amps = plan.amplitude
+    exc = plan.excitation_channel
+    if loop.nonlinearity is None:
+        lin = _linear(loop, program, f, exc, model)
+        nl = _zero_df
+    else:
+        lin = linearise(loop, program, f, excitation=exc, model=model)
+        nl = loop.nonlinearity.nonlinearity
+    # each point has its own amplitude: solve row by row on the diagonal
+    sol = solve(lin, nl, amps, per_row=True)
+    pick = follow_branch(sol)
+    rows = np.arange(f.size)
+    a = sol.amplitude[rows, 0, pick]
+    gain = sol.gain[rows, 0, pick]
+    count = sol.count[:, 0]
+    phasors = lin.signal_phasors(gain) * amps[:, None]            # (F, S)
+    resp = predict_responses(lin, gain, responses)
+    h = plan.integration.harmonics
+    points = []
+    for k in range(f.size):
+        ph, un, dc, zero = {}, {}, {}, {}
+        for ch, sig in program.record:
+            z = np.full(h + 1, np.nan + 0j)
+            z[0] = phasors[k, lin.index(sig)]
+            ph[ch], un[ch] = z, np.where(np.isnan(z.real), np.nan, 0.0)
+            dc[ch], zero[ch] = 0.0, 0.0
+        points.append(FRFPoint(
+            index=k, frequency_hz=float(f[k]), amplitude=float(amps[k]), phasor=ph,
+            uncertainty=un, dc=dc, noise_rms=zero, thd={c: float("nan") for c in ph},
+            snr_db={c: float("inf") for c in ph},
+            response={r.name: complex(resp[r.name][k]) for r in responses},
+            response_uncertainty={r.name: 0.0 for r in responses},
+            settled=True, transient=0.0, settle_s=0.0, integration_s=0.0, settle_blocks=0,
+            flags={}, extra={"nl_amplitude": float(a[k]), "solutions": int(count[k])}))
+    return points, sol
+
+
+def _linear(loop, program, f, exc, model):
+    """A loop without nonlinearity: solved with a zero describing function, so the only
+    solution is the linear response (``nl_amplitude`` is then the excitation's)."""
+    from dataclasses import replace
+
+    from sinelab.instruments.loop import NonlinearElement
+    from sinelab.instruments.models import DeadZone
+
+    dummy = replace(loop, nonlinearity=NonlinearElement(exc, "__w__", DeadZone(0.0, 0.0)))
+    return linearise(dummy, program, f, excitation=exc, model=model)
+
+
+def run_predictions(cfg, output, *, model: str = "discrete", append: bool = False,
+                    overwrite: bool = False, suffix: str = "") -> list[str]:
+    """Predict every sweep of ``cfg`` into ``output``; returns the sweep names written."""
+    from pathlib import Path
+
+    from sinelab.data.errors import StoreError
+    from sinelab.data.store import Store, check_new_names
+    from sinelab.instruments import open_instrument
+    from sinelab.sweep.measure import layout_for
+    from sinelab.sweep.scheduler import check_plans
+
+    if model not in ("discrete", "continuous"):
+        raise ConfigError(f"--model = {model!r}: must be 'discrete' or 'continuous'")
+    output = Path(output)
+    plans = cfg.plans()
+    with open_instrument(cfg.instrument) as inst:
+        check_plans(inst, plans, cfg.responses)
+        loop_of(inst)
+        layout = layout_for(inst, cfg)
+        from dataclasses import replace
+
+        layout = replace(layout, flags=(), extra=PREDICTION_EXTRA)
+        names = [p.name + suffix for p in plans]
+        results = [predict_plan(inst, p, cfg.responses, model=model)[0] for p in plans]
+        if output.exists() and not (append or overwrite):
+            raise StoreError(f"{output}: exists; use --append to add sweeps or --force to replace it")
+        if append and output.exists():
+            check_new_names(output, names)
+            mode = "a"
+        else:
+            if output.exists():
+                output.unlink()
+            mode = "w"
+        attrs: dict[str, Any] = {
+            "kind": "prediction", "model": model, "method": "describing function",
+            "config_toml": cfg.source, "config_json": cfg.to_json(),
+            "instrument_json": json.dumps(inst.describe(), default=str),
+            "description": cfg.description,
+            "config_path": str(cfg.path) if cfg.path else "",
+        }
+        with Store(output, mode) as store:
+            for plan, name, points in zip(plans, names, results):
+                w = store.create_sweep(name, layout, points_planned=len(points),
+                                       attrs=dict(attrs, direction=plan.direction,
+                                                  sample_rate_hz=plan.sample_rate_hz))
+                for p in points:
+                    w.append(p)
+                w.finish("complete")
+    return names
