@@ -148,3 +148,34 @@ def run_predictions(cfg, output, *, model: str = "discrete", append: bool = Fals
                     w.append(p)
                 w.finish("complete")
     return names
+
+
+def margins_table(cfg, alphas, *, model: str = "continuous", response: str = "OL",
+                  points: int = 4000):
+    """The paper's Table I: margins of the linear high-gain limit (the nonlinearity as the
+    constant gain ``alpha``) for every ``alpha``, and the circle criterion of the loop.
+
+    Returns ``(rows, circle)``: one :class:`~sinelab.identify.stability.Margins` per alpha,
+    and the :class:`~sinelab.identify.stability.CircleCriterion` from ``G = -(w -> x)``.
+    """
+    from sinelab.instruments import open_instrument
+
+    from .stability import circle_criterion, margins
+
+    spec = next((r for r in cfg.responses if r.name == response), None)
+    if spec is None:
+        raise ConfigError(f"--response {response!r}: the config has no such response; "
+                          f"responses: {', '.join(r.name for r in cfg.responses) or 'none'}")
+    with open_instrument(cfg.instrument) as inst:
+        loop, program = loop_of(inst)
+        if loop.nonlinearity is None:
+            raise ConfigError(f"instrument.kind = {inst.kind!r}: margins against a gain limit "
+                              "need a loop with a nonlinearity")
+        f_lo = max(float(np.min(cfg.frequency_hz)) / 10.0, 0.1)
+        f = np.geomspace(f_lo, 0.45 * program.sample_rate_hz, points)
+        lin = linearise(loop, program, f, excitation=cfg.excitation_channel, model=model)
+        rows = []
+        for a in alphas:
+            ol = predict_responses(lin, np.full(f.size, float(a)), [spec])[spec.name]
+            rows.append(margins(f, ol))
+        return rows, circle_criterion(f, -lin.g)

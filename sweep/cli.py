@@ -334,6 +334,40 @@ def predict(config, output, model, suffix, append, force):
 
 
 @main.command()
+@click.argument("config")
+@click.option("--alpha", "alphas", default="0,1,2,5,10,20", show_default=True,
+              help="Comma-separated gain limits (the nonlinearity as a constant gain).")
+@click.option("--model", type=click.Choice(["continuous", "discrete"]), default="continuous",
+              show_default=True, help="continuous: the paper's model; discrete: the simulator's.")
+@click.option("--response", default="OL", show_default=True, help="The open-loop response.")
+def margins(config, alphas, model, response):
+    """Stability margins of CONFIG's loop per gain limit (the paper's Table I)."""
+    from sinelab.data.errors import ConfigError
+    from sinelab.identify.predict import margins_table
+
+    from .config import load_config
+
+    try:
+        values = [float(a) for a in alphas.split(",") if a.strip()]
+    except ValueError:
+        raise ConfigError(f"--alpha = {alphas!r}: must be comma-separated numbers") from None
+    if not values or any(not (v >= 0) for v in values):
+        raise ConfigError(f"--alpha = {alphas!r}: must be numbers >= 0")
+    cfg = load_config(config)
+    rows, circle = margins_table(cfg, values, model=model, response=response)
+    click.echo(f"{cfg.name}: margins of the linear high-gain limit ({model} model, "
+               f"{response} = {next(r.expression for r in cfg.responses if r.name == response)})")
+    click.echo(f"{'alpha':>7} {'crossover_hz':>13} {'phase_margin_deg':>17} {'gain_margin_db':>15} "
+               f"{'phase_crossover_hz':>19} {'modulus_margin':>15} {'circle':>7}")
+    for a, m in zip(values, rows):
+        click.echo(f"{a:>7g} {m.crossover_hz:>13.1f} {m.phase_margin_deg:>17.2f} "
+                   f"{m.gain_margin_db:>15.2f} {m.phase_crossover_hz:>19.1f} "
+                   f"{m.modulus_margin:>15.3f} {'holds' if circle.holds_for(a) else 'fails':>7}")
+    click.echo(f"circle criterion: min Re G = {circle.min_re_g:.4f} at {circle.frequency_hz:.0f} Hz"
+               f" -> absolutely stable for a sector [0, alpha] with alpha < {circle.alpha_max:.1f}")
+
+
+@main.command()
 @click.option("-o", "--output-dir", default="sinelab-demo", show_default=True,
               help="Folder for demo.h5 and demo-bode.png.")
 def demo(output_dir):
