@@ -93,7 +93,8 @@ class LinearisedLoop:
         rows = slice(None) if rows is None else rows
         t0, g = self.t0[rows], self.g[rows]
         extra = (None,) * (np.ndim(n) - 1)
-        x = t0[(...,) + extra] / (1.0 - n * g[(...,) + extra])
+        with np.errstate(divide="ignore", invalid="ignore"):   # NaN-padded solutions
+            x = t0[(...,) + extra] / (1.0 - n * g[(...,) + extra])
         w = n * x
         s0 = self.s0[rows][(slice(None),) + extra + (slice(None),)]
         sw = self.sw[rows][(slice(None),) + extra + (slice(None),)]
@@ -234,7 +235,7 @@ def solve(lin: LinearisedLoop, nonlinearity, excitation, *, per_row: bool = Fals
     a_lo, a_hi = grid[ei], grid[ei + 1]
     f_lo, f_hi = fval[fi, ai, ei], fval[fi, ai, ei + 1]
     roots = _refine(lambda a: a * np.abs(1.0 - df(a) * g[fi]) - drive[fi, ai],
-                    a_lo, a_hi, f_lo, f_hi, iterations)
+                    a_lo, a_hi, f_lo, f_hi, iterations, scale=drive[fi, ai])
     count = np.zeros(drive.shape, dtype=np.int64)
     np.add.at(count, (fi, ai), 1)
     k_max = max(int(count.max()), 1)
@@ -250,8 +251,9 @@ def solve(lin: LinearisedLoop, nonlinearity, excitation, *, per_row: bool = Fals
                        count=count, gain=gain, linearised=lin)
 
 
-def _refine(fun, a_lo, a_hi, f_lo, f_hi, iterations):
-    """Illinois regula falsi in log(a), vectorised over brackets."""
+def _refine(fun, a_lo, a_hi, f_lo, f_hi, iterations, scale=None):
+    """Illinois regula falsi in log(a), vectorised over brackets; a bracket is done when
+    its residual is below 1e-14 of ``scale`` or its width below 1e-15 in log(a)."""
     x_lo, x_hi = np.log(a_lo), np.log(a_hi)
     f_lo, f_hi = f_lo.astype(float).copy(), f_hi.astype(float).copy()
     side = np.zeros(x_lo.shape, dtype=np.int8)
@@ -276,7 +278,8 @@ def _refine(fun, a_lo, a_hi, f_lo, f_hi, iterations):
         side = np.where(same_lo, 1, -1).astype(np.int8)
         f_lo, f_hi = f_lo_new, f_hi_new
         x = xn
-        done = done | (fn == 0) | (np.abs(x_hi - x_lo) < 1e-15)
+        small = (np.abs(fn) <= 1e-14 * scale) if scale is not None else (fn == 0)
+        done = done | small | (np.abs(x_hi - x_lo) < 1e-15)
         if np.all(done):
             break
     return np.exp(x)
