@@ -169,19 +169,26 @@ def plan(config, points):
 @main.command()
 @click.argument("file")
 def show(file):
-    """List the sweeps and simulations in FILE with a one-line summary each."""
+    """List the sweeps, simulations and dropout studies in FILE, a line each."""
+    from sinelab.data.dropout_store import dropout_summaries
     from sinelab.data.store import Store
     from sinelab.data.timeseries import simulation_summaries
 
     with Store(file, "r") as s:
         rows = s.summaries()
         sims = simulation_summaries(s.file)
-    if not rows and not sims:
+        drops = dropout_summaries(s.file)
+    if not rows and not sims and not drops:
         click.echo(f"{file}: no sweeps")
     for d in rows:
         click.echo(_summary_line(d))
     for d in sims:
         click.echo(_simulation_line(d))
+    for d in drops:
+        click.echo(f"{d['name']:<24} {d['kind']:<11} {d['points']:>4} frequencies  "
+                   f"{d['start_hz']:.4g}..{d['stop_hz']:.4g} Hz  variants: "
+                   f"{', '.join(d['variants'])} (searched: {', '.join(d['measured']) or '-'})  "
+                   f"{d['model_kind']} model  {d['created_utc']}")
 
 
 @main.command()
@@ -365,6 +372,43 @@ def margins(config, alphas, model, response):
                    f"{m.modulus_margin:>15.3f} {'holds' if circle.holds_for(a) else 'fails':>7}")
     click.echo(f"circle criterion: min Re G = {circle.min_re_g:.4f} at {circle.frequency_hz:.0f} Hz"
                f" -> absolutely stable for a sector [0, alpha] with alpha < {circle.alpha_max:.1f}")
+
+
+@main.command("dropout")
+@click.argument("config")
+@click.option("-o", "--output", required=True, help="HDF5 file to write (.h5).")
+@click.option("--append", is_flag=True, help="Add the study to an existing sinelab file.")
+@click.option("--force", is_flag=True, help="Replace an existing output file.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress output.")
+def dropout_command(config, output, append, force, quiet):
+    """Dropout levels of CONFIG (TOML with [dropout]): predicted (eqs. 14-15) and searched
+    in the time domain (bisection on the force until track loss or saturation)."""
+    from sinelab.data.dropout_store import check_dropout_target, write_dropout
+    from sinelab.identify.dropout import load_dropout_config, run_dropout
+
+    if append and force:
+        raise click.UsageError("--append and --force exclude each other")
+    cfg = load_dropout_config(config)
+    check_dropout_target(output, cfg.name, append=append, overwrite=force)
+
+    def progress(ev):
+        if not quiet and ev.finished:
+            click.echo(f"{ev.variant:<9} {ev.frequency_hz:9.4g} Hz  {ev.amplitude * 1e3:9.4g} mN"
+                       f"  ({ev.fired}, {ev.trials} trials)", err=True)
+
+    ds = run_dropout(cfg, progress=progress)
+    write_dropout(output, ds, append=append, overwrite=force)
+    n = ds.nominal
+    low = ds.levels.get("low_gain")
+    ratio = ds.improvement() if low is not None and low.measured else None
+    for k, f in enumerate(ds.frequency_hz):
+        line = (f"{f:9.4g} Hz  measured {n.i_drop_measured[k] * 1e3:8.4g} mN "
+                f"({n.limit_measured[k]})  predicted {n.i_drop_predicted[k] * 1e3:8.4g} mN "
+                f"({n.limit_predicted[k]})")
+        if ratio is not None:
+            line += f"  improvement {ratio[k]:.3g}x over alpha = 0"
+        click.echo(line)
+    click.echo(f"wrote dropout study {ds.name} ({len(ds)} frequencies) to {output}")
 
 
 @main.command()

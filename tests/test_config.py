@@ -29,9 +29,11 @@ from sinelab.sweep.measure import run_config
 # --------------------------------------------------------------------------------------
 
 # sweep configs only: a config with a [scenario] table is a time-domain simulation
-# (sweep simulate; tested in test_simulate.py)
+# (sweep simulate; tested in test_simulate.py), one with [dropout] a dropout study
+# (sweep dropout; tested in test_dropout.py)
 EXAMPLES = sorted(p.name for p in resources.files("sinelab.data").joinpath("examples").iterdir()
-                  if p.name.endswith(".toml") and "scenario" not in tomllib.loads(p.read_text()))
+                  if p.name.endswith(".toml")
+                  and not {"scenario", "dropout"} & set(tomllib.loads(p.read_text())))
 
 #: defaults documented in the module docstring of sinelab.sweep.config
 DEFAULTS = {
