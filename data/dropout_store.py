@@ -38,9 +38,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -293,48 +290,20 @@ def write_dropout(path, ds: DropoutDataset, *, append: bool = False,
         The file exists (and neither flag), is not a sinelab file, the folder is missing,
         or the name is taken.
     """
-    from .store import Store, software_version, utc_now
+    from .store import software_version, utc_now, write_atomically
 
     out = Path(path)
     check_dropout_target(out, ds.name, append=append, overwrite=overwrite)
-    tmp = out.parent / f".{out.name}.{uuid.uuid4().hex[:12]}.tmp"
-    try:
-        if append:
-            shutil.copyfile(out, tmp)
-            store = Store(tmp, "a")
-        else:
-            store = Store(tmp, "w")
-        with store:
-            _write_group(store.file, ds, utc_now(), software_version(), out)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, out)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
+    write_atomically(out, lambda store: _write_group(store.file, ds, utc_now(),
+                                                     software_version(), out), append=append)
 
 
 def check_dropout_target(path, name: str, *, append: bool = False,
                          overwrite: bool = False) -> None:
     """Refuse, before anything is simulated, a target :func:`write_dropout` would refuse."""
-    from .store import Store
+    from .store import check_target
 
-    out = Path(path)
-    if append and overwrite:
-        raise StoreError(f"{out}: append and overwrite exclude each other")
-    if not out.parent.is_dir():
-        raise StoreError(f"{out}: folder {out.parent} does not exist")
-    if append:
-        with Store(out, "r") as s:
-            if name in dropout_names(s.file):
-                raise StoreError(f"{out}: already holds dropout study {name!r}; give the "
-                                 "config another name or write to another file")
-    elif out.is_dir():
-        raise StoreError(f"{out}: is a folder")
-    elif out.exists() and not overwrite:
-        raise StoreError(f"{out}: exists; choose another name, --append or --force")
+    check_target(path, name, dropout_names, "dropout study", append=append, overwrite=overwrite)
 
 
 # -- reading ---------------------------------------------------------------------------

@@ -461,3 +461,51 @@ def remove_file(path) -> None:
         os.remove(path)
     except FileNotFoundError:
         pass
+
+
+def write_atomically(path, write, *, append: bool = False) -> None:
+    """Write a file in one piece: into a temporary copy in the same folder (of the existing
+    file when ``append``), then renamed over ``path``. ``write(store)`` gets the open
+    :class:`Store`. A crash or Ctrl-C leaves the old file (or none) untouched."""
+    import shutil
+    import uuid
+
+    out = Path(path)
+    tmp = out.parent / f".{out.name}.{uuid.uuid4().hex[:12]}.tmp"
+    try:
+        if append:
+            shutil.copyfile(out, tmp)
+            store = Store(tmp, "a")
+        else:
+            store = Store(tmp, "w")
+        with store:
+            write(store)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, out)
+    except BaseException:
+        if tmp.exists():
+            tmp.unlink()
+        raise
+
+
+def check_target(path, name: str, names, what: str, *, append: bool = False,
+                 overwrite: bool = False) -> None:
+    """Refuse, before any work, an output that :func:`write_atomically` should not write:
+    a missing folder, a folder as the file, an existing file without ``append`` or
+    ``overwrite``, or (appending) a ``name`` that ``names(h5file)`` already lists."""
+    out = Path(path)
+    if append and overwrite:
+        raise StoreError(f"{out}: append and overwrite exclude each other")
+    if not out.parent.is_dir():
+        raise StoreError(f"{out}: folder {out.parent} does not exist")
+    if append:
+        with Store(out, "r") as s:
+            if name in names(s.file):
+                raise StoreError(f"{out}: already holds {what} {name!r}; give the config "
+                                 "another name or write to another file")
+    elif out.is_dir():
+        raise StoreError(f"{out}: is a folder")
+    elif out.exists() and not overwrite:
+        raise StoreError(f"{out}: exists; choose another name, --append or --force")
