@@ -412,6 +412,57 @@ def dropout_command(config, output, append, force, quiet):
 
 
 @main.command()
+@click.argument("campaign_file", metavar="CAMPAIGN")
+@click.option("-o", "--output", required=True, help="HDF5 file of the campaign (.h5).")
+@click.option("--resume", is_flag=True, help="Continue an interrupted campaign: measure only what is missing.")
+@click.option("--force", is_flag=True, help="Start over: replace an existing output and its journal.")
+@click.option("-j", "--jobs", default=1, show_default=True, type=int,
+              help="Sweeps measured in parallel local processes (simulated instruments).")
+@click.option("--executor", type=click.Choice(["local", "dask"]), default="local", show_default=True)
+@click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask).")
+@click.option("-q", "--quiet", is_flag=True, help="No progress output.")
+def campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet):
+    """Measure every variant of CAMPAIGN (TOML) into one HDF5 file; crash-proof, resumable."""
+    from .campaign import journal_dir, load_campaign, run_campaign
+
+    if resume and force:
+        raise click.UsageError("--resume and --force exclude each other")
+    camp = load_campaign(campaign_file)
+    total = sum(len(v.sweep_names()) for v in camp.variants)
+    state = {"done": 0, "last": 0.0, "saved": 0}
+    tty = sys.stderr.isatty()
+
+    def progress(event, info):
+        if quiet:
+            return
+        now = time.perf_counter()
+        if event == "sweep-done":
+            state["done"] += 1
+            click.echo(("\r" if tty else "") + f"{camp.name}: variant {info} done "
+                       f"({state['done']}/{len(camp.variants)} variants, {total} sweeps)"
+                       .ljust(100), err=True)
+        elif event == "point" and (tty or now - state["last"] >= 2.0):
+            sweep, k, n, f = info
+            line = (f"{camp.name}: {sweep} point {k}/{n} {f:10.4g} Hz "
+                    f"({state['done']}/{len(camp.variants)} variants done, "
+                    f"{state['saved']} points saved)")
+            click.echo(("\r" + line.ljust(100)) if tty else line, nl=not tty, err=True)
+            state["last"] = now
+        elif event == "saved":
+            state["saved"] = info
+
+    try:
+        stats = run_campaign(camp, output, resume=resume, overwrite=force, jobs=jobs,
+                             executor=executor, scheduler=scheduler, progress=progress)
+    except KeyboardInterrupt:
+        click.echo(f"\ninterrupted: every finished point is kept ({state['saved']} in {output}, "
+                   f"all in {journal_dir(output).name}); continue with --resume", err=True)
+        sys.exit(130)
+    click.echo(f"wrote campaign {camp.name} to {output}: {stats.measured} variants measured, "
+               f"{stats.skipped} already complete, {stats.points} points, {_fmt_s(stats.wall_s)}")
+
+
+@main.command()
 @click.option("-o", "--output-dir", default="sinelab-demo", show_default=True,
               help="Folder for demo.h5 and demo-bode.png.")
 def demo(output_dir):

@@ -1,0 +1,80 @@
+"""Append-only journal files: the crash-safe record of a campaign's measured points.
+
+A journal is a file of records, each ``length (8 bytes) | crc32 (4 bytes) | payload``
+(the payload a pickle), appended and ``fsync``-ed one at a time. A kill at any moment can
+leave at most a torn last record, which :func:`read_records` detects (short read or bad
+checksum) and ignores; every record written before it reads back exactly. HDF5 files, which
+a kill in the middle of a write can corrupt, are only ever produced from journals and
+renamed into place whole (:func:`sinelab.data.store.write_atomically`).
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import struct
+import zlib
+from pathlib import Path
+from typing import Any, Iterator
+
+_HEADER = struct.Struct("<QI")
+
+
+class Journal:
+    """One append-only journal file, opened for appending (created when missing)."""
+
+    def __init__(self, path, *, sync: bool = True):
+        self.path = Path(path)
+        self.sync = sync
+        good = valid_length(self.path) if self.path.exists() else 0
+        self._fh = open(self.path, "ab")
+        if self._fh.tell() != good:          # a torn tail from a kill: cut it off
+            self._fh.truncate(good)
+            self._fh.seek(good)
+
+    def append(self, obj: Any) -> None:
+        payload = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        self._fh.write(_HEADER.pack(len(payload), zlib.crc32(payload)) + payload)
+        self._fh.flush()
+        if self.sync:
+            os.fsync(self._fh.fileno())
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+    def __enter__(self) -> "Journal":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _scan(path) -> Iterator[tuple[int, bytes]]:
+    with open(path, "rb") as fh:
+        pos = 0
+        while True:
+            head = fh.read(_HEADER.size)
+            if len(head) < _HEADER.size:
+                return
+            n, crc = _HEADER.unpack(head)
+            payload = fh.read(n)
+            if len(payload) < n or zlib.crc32(payload) != crc:
+                return
+            pos += _HEADER.size + n
+            yield pos, payload
+
+
+def valid_length(path) -> int:
+    """Bytes of ``path`` made of whole, intact records."""
+    end = 0
+    for end, _ in _scan(path):
+        pass
+    return end
+
+
+def read_records(path) -> list[Any]:
+    """Every intact record of a journal, in order (a torn tail is ignored)."""
+    if not Path(path).exists():
+        return []
+    return [pickle.loads(payload) for _, payload in _scan(path)]
