@@ -348,6 +348,17 @@ class SweepWriter:
         self.store.file.flush()
 
 
+def attr_value(v: Any) -> Any:
+    """An HDF5 attribute as a plain Python value (str, list, int, float)."""
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
 def _read_group(g, name: str) -> FRFDataset:
     k = int(g.attrs["points_written"])
 
@@ -376,15 +387,7 @@ def _read_group(g, name: str) -> FRFDataset:
                 diagnostics[fl] = arr(f"diagnostics/flags/{fl}")
         else:
             diagnostics[d] = arr(f"diagnostics/{d}")
-    metadata = {}
-    for key, value in g.attrs.items():
-        if isinstance(value, bytes):
-            value = value.decode()
-        elif isinstance(value, np.ndarray):
-            value = value.tolist()
-        elif isinstance(value, np.generic):
-            value = value.item()
-        metadata[key] = value
+    metadata = {key: attr_value(value) for key, value in g.attrs.items()}
     for key in ("config_json", "instrument_json"):
         if key in metadata:
             try:

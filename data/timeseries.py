@@ -230,13 +230,9 @@ def check_simulation_target(path, name: str, *, append: bool = False,
 # -- reading ---------------------------------------------------------------------------
 
 def _value(v: Any) -> Any:
-    if isinstance(v, bytes):
-        return v.decode()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.generic):
-        return v.item()
-    return v
+    from .store import attr_value
+
+    return attr_value(v)
 
 
 def _metadata(attrs) -> dict[str, Any]:
