@@ -6,6 +6,10 @@ leave at most a torn last record, which :func:`read_records` detects (short read
 checksum) and ignores; every record written before it reads back exactly. HDF5 files, which
 a kill in the middle of a write can corrupt, are only ever produced from journals and
 renamed into place whole (:func:`sinelab.data.store.write_atomically`).
+
+One writer at a time: an open :class:`Journal` holds an exclusive ``flock`` on its file, so a
+second writer (for example a worker left running by a killed campaign while the campaign is
+resumed) cannot interleave records or cut off a record that is being written.
 """
 
 from __future__ import annotations
@@ -13,24 +17,54 @@ from __future__ import annotations
 import os
 import pickle
 import struct
+import time
 import zlib
 from pathlib import Path
 from typing import Any, Iterator
 
+from .errors import StoreError
+
 _HEADER = struct.Struct("<QI")
+
+#: seconds a new writer waits for another process to release a journal
+LOCK_WAIT_S = 10.0
+
+
+def _lock(fh, path: Path, wait_s: float) -> None:
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: no locking
+        return
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            if time.monotonic() >= deadline:
+                fh.close()
+                raise StoreError(f"{path}: journal is being written by another process "
+                                 f"(waited {wait_s:g} s); is the campaign running twice?") from None
+            time.sleep(0.05)
 
 
 class Journal:
     """One append-only journal file, opened for appending (created when missing)."""
 
-    def __init__(self, path, *, sync: bool = True):
+    def __init__(self, path, *, sync: bool = True, lock_wait_s: float = LOCK_WAIT_S):
         self.path = Path(path)
         self.sync = sync
-        good = valid_length(self.path) if self.path.exists() else 0
         self._fh = open(self.path, "ab")
+        _lock(self._fh, self.path, lock_wait_s)   # before looking at the tail
+        good = valid_length(self.path)
         if self._fh.tell() != good:          # a torn tail from a kill: cut it off
             self._fh.truncate(good)
             self._fh.seek(good)
+
+    @property
+    def empty(self) -> bool:
+        """True when the journal holds no intact record."""
+        return self._fh.tell() == 0
 
     def append(self, obj: Any) -> None:
         payload = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)

@@ -423,16 +423,43 @@ def dropout_command(config, output, append, force, quiet):
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
 def campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet):
     """Measure every variant of CAMPAIGN (TOML) into one HDF5 file; crash-proof, resumable."""
-    from .campaign import journal_dir, load_campaign, run_campaign
+    import os
 
     if resume and force:
         raise click.UsageError("--resume and --force exclude each other")
-    camp = load_campaign(campaign_file)
+    # One BLAS thread in every process of a campaign, set before numpy is first imported:
+    # the thread count changes the last bit of a demodulated result, and one thread is what
+    # pool workers and Dask workers run, so every executor gives the same sweeps bit for
+    # bit (and N processes on N cores do not oversubscribe them). Restored afterwards.
+    blas = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    saved_env = {k: os.environ.get(k) for k in blas}
+    for k in blas:
+        os.environ.setdefault(k, "1")
+    try:
+        _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet)
+    finally:
+        for k, v in saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet):
+    try:
+        from .campaign import journal_dir, load_campaign, run_campaign
+
+        camp = load_campaign(campaign_file)
+    except KeyboardInterrupt:   # while importing and validating: nothing written yet
+        click.echo("\ninterrupted before measuring: nothing written", err=True)
+        sys.exit(130)
     total = sum(len(v.sweep_names()) for v in camp.variants)
     state = {"done": 0, "last": 0.0, "saved": 0}
     tty = sys.stderr.isatty()
 
     def progress(event, info):
+        if event == "saved":
+            state["saved"] = info
         if quiet:
             return
         now = time.perf_counter()
@@ -448,8 +475,6 @@ def campaign(campaign_file, output, resume, force, jobs, executor, scheduler, qu
                     f"{state['saved']} points saved)")
             click.echo(("\r" + line.ljust(100)) if tty else line, nl=not tty, err=True)
             state["last"] = now
-        elif event == "saved":
-            state["saved"] = info
 
     try:
         stats = run_campaign(camp, output, resume=resume, overwrite=force, jobs=jobs,

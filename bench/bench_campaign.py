@@ -1,0 +1,129 @@
+"""Campaign throughput: a 12-sweep campaign of the simulated CD drive, --jobs 1 against
+--jobs 2, and what a campaign costs per sweep over running the same sweeps directly.
+
+Two campaigns of 12 variants (excitation 1, 2, 3, 4, 6, 9 mN x alpha 0, 10) of
+data/examples/cd-nominal-3mN.toml (80 points, 10 Hz..5 kHz): as shipped (each sweep about
+a quarter of a second here), and "long" with integration.min_s = 3 s per point (each
+sweep about two seconds), where fixed costs matter less.
+
+Each measurement is a fresh process doing what ``sweep campaign -o OUT --force --jobs N``
+does (one-thread BLAS, load and validate the campaign, run it), timed whole ("process")
+and inside run_campaign ("campaign"). The direct baseline measures the same 12 sweeps
+with sinelab.sweep.measure.run_config, one after another in one process, each into its
+own file. Per-sweep overhead: (campaign time - direct time) / 12 for --jobs 1, and
+(2 x campaign time - direct time) / 12 for --jobs 2 (the time of two lanes not spent
+measuring, per sweep).
+
+Run by hand (CI times nothing):  python bench/bench_campaign.py [--repeats 3] [--only short]
+Prints medians over the repeats, measured in one run (this machine is shared and noisy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+BLAS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+CAMPAIGN = """
+name = "bench-{kind}"
+base = "{base}"
+[grid]
+"excitation.amplitude" = [0.001, 0.002, 0.003, 0.004, 0.006, 0.009]
+"instrument.alpha" = [0.0, 10.0]
+{extra}
+"""
+
+KINDS = {"short": "", "long": '"integration.min_s" = [3.0]'}
+
+
+def write_campaign(folder: Path, kind: str) -> Path:
+    from sinelab.data import shipped_path
+
+    p = folder / f"{kind}.toml"
+    p.write_text(CAMPAIGN.format(kind=kind, base=shipped_path("examples/cd-nominal-3mN.toml"),
+                                 extra=KINDS[kind]))
+    return p
+
+
+def child_campaign(camp: str, out: str, jobs: int) -> dict:
+    t0 = time.perf_counter()
+    from sinelab.sweep.campaign import load_campaign, run_campaign
+
+    c = load_campaign(camp)
+    t_load = time.perf_counter() - t0
+    st = run_campaign(c, out, overwrite=True, jobs=jobs)
+    return {"load_s": t_load, "campaign_s": st.wall_s, "rebuild_s": st.rebuild_s,
+            "rebuilds": st.rebuilds, "sweep_s": sorted(st.per_sweep_s.values())}
+
+
+def child_direct(camp: str, folder: str) -> dict:
+    from sinelab.sweep.campaign import load_campaign
+    from sinelab.sweep.measure import run_config
+
+    c = load_campaign(camp)
+    times = []
+    for v in c.variants:
+        out = Path(folder) / f"{v.name}.h5"
+        t0 = time.perf_counter()
+        run_config(v.config, out, overwrite=True)
+        times.append(time.perf_counter() - t0)
+    return {"direct_s": sum(times), "sweep_s": sorted(times)}
+
+
+def in_child(*args) -> tuple[dict, float]:
+    env = dict(os.environ, **{k: os.environ.get(k, "1") for k in BLAS})
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, __file__, "--child", *map(str, args)], env=env,
+                          capture_output=True, text=True, check=True)
+    wall = time.perf_counter() - t0
+    return json.loads(proc.stdout.strip().splitlines()[-1]), wall
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--only", choices=sorted(KINDS), default=None)
+    ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        what, *rest = args.child
+        res = child_campaign(rest[0], rest[1], int(rest[2])) if what == "campaign" else \
+            child_direct(rest[0], rest[1])
+        print(json.dumps(res))
+        return
+    tmp = Path(tempfile.mkdtemp(prefix="bench-campaign-"))
+    print(f"{os.cpu_count()} CPUs; medians of {args.repeats} runs; one-thread BLAS everywhere")
+    for kind in [args.only] if args.only else list(KINDS):
+        camp = write_campaign(tmp, kind)
+        direct = [in_child("direct", camp, tmp)[0] for _ in range(args.repeats)]
+        d = statistics.median(r["direct_s"] for r in direct)
+        per = statistics.median(statistics.median(r["sweep_s"]) for r in direct)
+        print(f"\n{kind}: 12 sweeps of 80 points; run_config one after another: {d:.2f} s "
+              f"(a sweep {per:.2f} s)")
+        print(f"{'jobs':>4} {'process_s':>9} {'load_s':>7} {'campaign_s':>10} {'rebuild_s':>9} "
+              f"{'rebuilds':>8} {'overhead/sweep_s':>16}")
+        walls = {}
+        for jobs in (1, 2):
+            rows = [in_child("campaign", camp, tmp / f"{kind}-{jobs}.h5", jobs)
+                    for _ in range(args.repeats)]
+            pw = statistics.median(w for _, w in rows)
+            cw = statistics.median(r["campaign_s"] for r, _ in rows)
+            walls[jobs] = (pw, cw)
+            over = (jobs * cw - d) / 12
+            print(f"{jobs:4d} {pw:9.2f} {statistics.median(r['load_s'] for r, _ in rows):7.2f} "
+                  f"{cw:10.2f} {statistics.median(r['rebuild_s'] for r, _ in rows):9.2f} "
+                  f"{statistics.median(r['rebuilds'] for r, _ in rows):8.0f} {over:16.3f}")
+        print(f"speed-up --jobs 2 over --jobs 1: {walls[1][0] / walls[2][0]:.2f}x (process), "
+              f"{walls[1][1] / walls[2][1]:.2f}x (campaign); ideal on 2 cores 2x")
+
+
+if __name__ == "__main__":
+    main()
