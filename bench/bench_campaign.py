@@ -100,7 +100,8 @@ def main():
         print(json.dumps(res))
         return
     tmp = Path(tempfile.mkdtemp(prefix="bench-campaign-"))
-    print(f"{os.cpu_count()} CPUs; medians of {args.repeats} runs; one-thread BLAS everywhere")
+    print(f"{os.cpu_count()} CPUs; medians of {args.repeats} runs; one-thread BLAS everywhere; "
+          f"load average {os.getloadavg()[0]:.2f} (other work on the machine skews everything)")
     for kind in [args.only] if args.only else list(KINDS):
         camp = write_campaign(tmp, kind)
         direct = [in_child("direct", camp, tmp)[0] for _ in range(args.repeats)]
@@ -122,7 +123,8 @@ def main():
                   f"{cw:10.2f} {statistics.median(r['rebuild_s'] for r, _ in rows):9.2f} "
                   f"{statistics.median(r['rebuilds'] for r, _ in rows):8.0f} {over:16.3f}")
         print(f"speed-up --jobs 2 over --jobs 1: {walls[1][0] / walls[2][0]:.2f}x (process), "
-              f"{walls[1][1] / walls[2][1]:.2f}x (campaign); ideal on 2 cores 2x")
+              f"{walls[1][1] / walls[2][1]:.2f}x (campaign); ideal on 2 cores 2x "
+              f"(load average now {os.getloadavg()[0]:.2f})")
 
 
 if __name__ == "__main__":
