@@ -102,8 +102,8 @@ def _scan(path) -> Iterator[tuple[int, bytes]]:
 def valid_length(path) -> int:
     """Bytes of ``path`` made of whole, intact records."""
     end = 0
-    for end, _ in _scan(path):
-        pass
+    for pos, _ in _scan(path):
+        end = pos
     return end
 
 

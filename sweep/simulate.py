@@ -125,8 +125,9 @@ class Scenario:
                               "Hz)")
 
     def excitation(self, time_s: np.ndarray) -> np.ndarray:
-        """The excitation at ``time_s`` (s, from ``-settle_s``), in the output's unit."""
-        raise NotImplementedError
+        """The excitation at ``time_s`` (s, from ``-settle_s``), in the output's unit.
+        Every scenario kind (Sine, Shock, BlackDot) defines it."""
+        raise TypeError(f"{type(self).__name__} is not a scenario kind: use Sine, Shock or BlackDot")
 
     def gate(self, time_s: np.ndarray) -> np.ndarray | None:
         """Mask of the gated signal at ``time_s`` (1 passes, 0 reads 0); None: no gate."""
