@@ -52,15 +52,20 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from sinelab.data.errors import ConfigError, StoreError
-from sinelab.data.journal import Journal, read_records, valid_length
+from sinelab.data.journal import valid_length
 from sinelab.data.validate import Section, check_name, read_toml
 
+from .campaign_journal import journal_dir, measure_variant, sweep_state
+from .campaign_output import read_campaign_index, rebuild
 from .config import SweepConfig, config_from_table
+
+__all__ = ["Campaign", "CampaignStats", "Variant", "campaign_from_table", "journal_dir",
+           "load_campaign", "read_campaign_index", "rebuild", "run_campaign"]
 
 #: thread-count variables of the BLAS libraries numpy may use
 BLAS_THREADS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -229,185 +234,6 @@ def _check_instruments(variants: Sequence[Variant]) -> None:
             raise ConfigError(f"variant {v.name!r}: {exc}") from None
 
 
-# -- journals ---------------------------------------------------------------------------
-
-
-def journal_dir(output) -> Path:
-    out = Path(output)
-    return out.with_name(out.name + ".journal")
-
-
-class JournalSink:
-    """The engine's sink writing each sweep's points to its own journal.
-
-    ``journals`` may hold journals opened (and so locked) beforehand, by sweep name."""
-
-    def __init__(self, folder: Path, variant: Variant, on_point: Callable | None = None,
-                 layout=None, attrs: Mapping[str, Any] | None = None,
-                 journals: Mapping[str, Journal] | None = None):
-        self.folder = folder
-        self.variant = variant
-        self.on_point = on_point
-        self.layout = layout
-        self.attrs = dict(attrs or {})
-        self.opened: dict[str, Journal] = dict(journals or {})
-        self.journals: dict[str, Journal] = {}
-
-    def begin(self, plan) -> None:
-        j = self.opened.pop(plan.name, None) or Journal(self.folder / f"{plan.name}.rec")
-        if j.empty:   # new, or a kill tore its begin record (then nothing else is in it)
-            j.append({"record": "begin", "sweep": plan.name, "variant": self.variant.name,
-                      "key": self.variant.key, "direction": plan.direction,
-                      "points_planned": len(plan.points), "started_utc": _utc(),
-                      "layout": self.layout,
-                      "attrs": dict(self.attrs, direction=plan.direction,
-                                    sample_rate_hz=plan.sample_rate_hz)})
-        self.journals[plan.name] = j
-
-    def point(self, plan, point) -> None:
-        self.journals[plan.name].append({"record": "point", "point": point})
-        if self.on_point is not None:
-            self.on_point(plan, point)
-
-    def end(self, plan, status: str) -> None:
-        j = self.journals.pop(plan.name)
-        if status == "complete":
-            j.append({"record": "end", "status": status, "finished_utc": _utc()})
-        j.close()
-
-    def close(self) -> None:
-        for j in (*self.opened.values(), *self.journals.values()):
-            j.close()
-        self.opened.clear()
-        self.journals.clear()
-
-
-def _utc() -> str:
-    from sinelab.data.store import utc_now
-
-    return utc_now()
-
-
-def sweep_state(folder: Path, sweep: str) -> dict[str, Any]:
-    """What a sweep's journal holds: begin record, points (by index), completion."""
-    recs = read_records(folder / f"{sweep}.rec")
-    state = {"begin": None, "points": [], "complete": False, "finished_utc": ""}
-    for r in recs:
-        if r["record"] == "begin":
-            state["begin"] = r
-        elif r["record"] == "point":
-            state["points"].append(r["point"])
-        elif r["record"] == "end":
-            state["complete"] = True
-            state["finished_utc"] = r.get("finished_utc", "")
-    return state
-
-
-# -- running ----------------------------------------------------------------------------
-
-
-def _remaining(plans, states: Mapping[str, Mapping[str, Any]]):
-    """The plans (or their tails) a variant still has to measure, given its sweeps' states:
-    complete sweeps are skipped, a partial one restarts at its first missing point (with a
-    ramp-in and fresh settling there)."""
-    todo = []
-    for plan in plans:
-        st = states.get(plan.name)
-        if st is None:
-            todo.append(plan)
-        elif not st["complete"]:
-            done = st["points"] if isinstance(st["points"], int) else len(st["points"])
-            todo.append(replace(plan, points=plan.points[done:]) if done else plan)
-    return todo
-
-
-def _end_full_sweeps(plans, states, append) -> None:
-    """A sweep whose journal holds every planned point but no end record (a kill between
-    the last two appends) is complete: write its end record with ``append(name, record)``
-    instead of leaving it partial for ever."""
-    for plan in plans:
-        st = states.get(plan.name)
-        if (st is not None and st["begin"] is not None and not st["complete"]
-                and len(st["points"]) >= len(plan.points)):
-            append(plan.name, {"record": "end", "status": "complete", "finished_utc": _utc()})
-            st["complete"] = True
-
-
-def measure_variant(table: Mapping[str, Any], folder: str, progress=None) -> str:
-    """Measure what one variant's journals lack (run in-process or in a worker)."""
-    from sinelab.instruments import open_instrument
-
-    from .scheduler import Engine
-
-    cfg = config_from_table(table, source=json.dumps(table, default=str))
-    variant = Variant(cfg.name, {}, table, cfg)
-    fold = Path(folder)
-    journals: dict[str, Journal] = {}
-    try:
-        states = {}
-        for plan in cfg.plans():
-            # lock the journal first, then read it: nobody can append in between
-            journals[plan.name] = Journal(fold / f"{plan.name}.rec")
-            states[plan.name] = sweep_state(fold, plan.name)
-        _end_full_sweeps(cfg.plans(), states, lambda name, r: journals[name].append(r))
-        todo = _remaining(cfg.plans(), states)
-        if not todo:
-            return cfg.name
-        with open_instrument(cfg.instrument) as inst:
-            layout, attrs = sweep_layout_and_attrs(inst, cfg, variant)
-            Engine(inst, cfg.responses, progress).run(
-                todo, JournalSink(fold, variant, layout=layout, attrs=attrs,
-                                  journals={p.name: journals[p.name] for p in todo}))
-    finally:
-        for j in journals.values():
-            j.close()
-    return cfg.name
-
-
-def sweep_layout_and_attrs(inst, cfg: SweepConfig, variant: Variant):
-    from .measure import layout_for
-
-    attrs = {"config_toml": cfg.source, "config_json": cfg.to_json(),
-             "instrument_json": json.dumps(inst.describe(), default=str),
-             "description": cfg.description, "variant": variant.name,
-             "variant_overrides_json": json.dumps(dict(variant.overrides), default=str)}
-    return layout_for(inst, cfg), attrs
-
-
-def collect_variant(table: Mapping[str, Any],
-                    states: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
-    """Measure what a variant lacks and return its points per sweep (for Dask workers,
-    which need not share a file system with the client). ``states`` maps sweep names to
-    ``{"complete": bool, "points": count}`` of what the client's journals hold; the same
-    rule as :func:`measure_variant` decides what is measured, so the points are the same."""
-    from sinelab.instruments import open_instrument
-
-    from .scheduler import Engine
-
-    cfg = config_from_table(table, source=json.dumps(table, default=str))
-
-    class Collect:
-        def __init__(self):
-            self.points: dict[str, list] = {}
-
-        def begin(self, plan):
-            self.points[plan.name] = []
-
-        def point(self, plan, point):
-            self.points[plan.name].append(point)
-
-        def end(self, plan, status):
-            pass
-
-    sink = Collect()
-    todo = _remaining(cfg.plans(), states or {})
-    with open_instrument(cfg.instrument) as inst:
-        layout, attrs = sweep_layout_and_attrs(inst, cfg, Variant(cfg.name, {}, table, cfg))
-        if todo:
-            Engine(inst, cfg.responses).run(todo, sink)
-    return {"points": sink.points, "layout": layout, "attrs": attrs}
-
-
 MANIFEST = "campaign.json"
 LOCK = "lock"
 
@@ -464,12 +290,18 @@ def _check_resume(campaign: Campaign, folder: Path) -> None:
                 "data would be inconsistent (use a new output)")
 
 
+#: file descriptors of the folder locks this process holds (forked pool workers drop
+#: their copies, so a killed campaign's lock is free for --resume at once)
+HELD_LOCK_FDS: set[int] = set()
+
+
 class _FolderLock:
     """An exclusive ``flock`` on ``OUT.h5.journal/lock``: one campaign run per output.
     The kernel drops it when the process dies, however it dies."""
 
     def __init__(self, folder: Path, out: Path):
         self.fh = open(folder / LOCK, "a")
+        HELD_LOCK_FDS.add(self.fh.fileno())
         try:
             import fcntl
 
@@ -477,11 +309,12 @@ class _FolderLock:
         except ImportError:  # pragma: no cover - not POSIX
             pass
         except BlockingIOError:
-            self.fh.close()
+            self.release()
             raise StoreError(f"{out}: another campaign run is writing it (its journal "
                              f"{folder.name} is locked)") from None
 
     def release(self) -> None:
+        HELD_LOCK_FDS.discard(self.fh.fileno())
         self.fh.close()
 
 
@@ -515,8 +348,12 @@ class CampaignStats:
 def run_campaign(campaign: Campaign, output, *, resume: bool = False, overwrite: bool = False,
                  jobs: int = 1, executor: str = "local", scheduler: str | None = None,
                  progress: Callable[[str, Any], None] | None = None,
-                 checkpoint_s: float = CHECKPOINT_S) -> CampaignStats:
+                 checkpoint_s: float = CHECKPOINT_S, predictor=None) -> CampaignStats:
     """Measure every variant of ``campaign`` into ``output`` (see the module docstring).
+
+    ``predictor`` computes the predictions of a ``predict = true`` campaign (needed then;
+    :class:`sinelab.identify.predict.PlanPredictor`: this package does not import
+    ``identify``).
 
     ``progress(event, info)`` is called with ``("sweep-start", name)``,
     ``("point", (sweep, k, n, frequency_hz))``, ``("sweep-done", name)`` and
@@ -524,6 +361,9 @@ def run_campaign(campaign: Campaign, output, *, resume: bool = False, overwrite:
     """
     out = Path(output)
     folder = journal_dir(out)
+    if campaign.predict and predictor is None:
+        raise ConfigError(f"campaign {campaign.name!r}: predict = true needs a predictor "
+                          "(from Python: predictor=sinelab.identify.predict.PlanPredictor())")
     if jobs < 1:
         raise ConfigError(f"--jobs = {jobs!r}: must be an integer >= 1")
     if executor not in ("local", "dask"):
@@ -539,7 +379,12 @@ def run_campaign(campaign: Campaign, output, *, resume: bool = False, overwrite:
     elif (out.exists() or folder.exists()) and not overwrite:
         raise StoreError(f"{out}: exists (or its journal {folder.name}); use --resume to "
                          "continue the campaign or --force to start over")
-    client = _dask_client(scheduler) if executor == "dask" else None
+    if executor == "dask":
+        from .campaign_exec import _dask_client
+
+        client = _dask_client(scheduler)
+    else:
+        client = None
     try:
         if not resume and (out.exists() or folder.exists()):
             if folder.exists():
@@ -552,7 +397,8 @@ def run_campaign(campaign: Campaign, output, *, resume: bool = False, overwrite:
         try:
             _remove_stale_temporaries(out)
             _write_text_atomically(folder / MANIFEST, json.dumps(_manifest(campaign), indent=1))
-            return _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s)
+            return _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s,
+                               predictor)
         finally:
             lock.release()
     finally:
@@ -560,7 +406,8 @@ def run_campaign(campaign: Campaign, output, *, resume: bool = False, overwrite:
             client.close()
 
 
-def _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s) -> CampaignStats:
+def _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s,
+                predictor) -> CampaignStats:
     stats = CampaignStats(sweeps=sum(len(v.sweep_names()) for v in campaign.variants))
     t0 = time.perf_counter()
     last = [-float("inf"), 0.0]   # time of the last rebuild, its duration
@@ -573,7 +420,7 @@ def _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s) -> 
     def checkpoint(force: bool = False) -> None:
         if force or due_in() <= 0:
             ts = time.perf_counter()
-            n = rebuild(campaign, out)
+            n = rebuild(campaign, out, predictor)
             stats.rebuilds += 1
             last[0] = time.perf_counter()
             last[1] = last[0] - ts
@@ -587,8 +434,12 @@ def _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s) -> 
     checkpoint(force=True)   # the file opens from the start
     try:
         if client is not None:
+            from .campaign_exec import _run_dask
+
             _run_dask(todo, folder, client, progress, checkpoint, stats)
         elif jobs > 1:
+            from .campaign_exec import _run_pool
+
             _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats)
         else:
             for v in todo:
@@ -614,384 +465,3 @@ def _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s) -> 
         stats.points = sum(len(sweep_state(folder, s)["points"])
                            for v in campaign.variants for s in v.sweep_names())
     return stats
-
-
-# -- worker processes -------------------------------------------------------------------
-
-_STOP = None   # in a pool worker: the parent's stop event
-
-
-def _worker_init(parent_pid: int, stop) -> None:
-    """Pool worker set-up: Ctrl-C is the parent's business (it sets ``stop``, and the
-    worker ends its sweep as partial at the next point); a worker whose parent died (a
-    killed campaign) exits at once instead of measuring on beside a resumed run."""
-    import signal
-    import threading
-
-    global _STOP
-    _STOP = stop
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    def watch():
-        while True:
-            if os.getppid() != parent_pid:
-                os._exit(1)
-            time.sleep(0.1)
-
-    threading.Thread(target=watch, daemon=True, name="sinelab-parent-watch").start()
-
-
-def _check_stop(*_) -> None:
-    if _STOP is not None and _STOP.is_set():
-        raise KeyboardInterrupt
-
-
-def _pool_measure(table: Mapping[str, Any], folder: str) -> float:
-    ts = time.perf_counter()
-    _check_stop()
-    measure_variant(table, folder, progress=_check_stop)
-    return time.perf_counter() - ts
-
-
-def _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats) -> None:
-    """Worker processes measure the variants, each taking the next one when free.
-
-    The workers run a one-thread BLAS (numpy's multi-threaded BLAS in N processes on N
-    cores spins for cores that are busy and made sweeps 2.5x slower). When this process
-    runs a one-thread BLAS too, it measures as one of the ``jobs``, between rebuilds: it
-    is warm (modules imported, kernels loaded) while a fresh worker takes about a second
-    to start, which is a whole simulated sweep."""
-    import collections
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
-    participate = _BLAS_SINGLE
-    queue = collections.deque(todo)
-    inflight: dict[Any, Variant] = {}
-    ctx = mp.get_context("spawn")
-    stop = ctx.Event()
-    workers = min(jobs - 1, len(todo) - 1) if participate else min(jobs, len(todo))
-    saved_env = {k: os.environ.get(k) for k in BLAS_THREADS_ENV}
-    for k in BLAS_THREADS_ENV:   # inherited by the workers spawned while the pool runs
-        os.environ.setdefault(k, "1")
-    pool = (cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                                   initializer=_worker_init, initargs=(os.getpid(), stop))
-            if workers > 0 else None)
-
-    def refill() -> None:
-        while queue and len(inflight) < workers:
-            v = queue.popleft()
-            inflight[pool.submit(_pool_measure, v.table, str(folder))] = v
-            if progress:
-                progress("sweep-start", v.name)
-
-    def harvest(timeout: float) -> None:
-        if inflight:
-            done, _ = cf.wait(inflight, timeout=timeout, return_when=cf.FIRST_COMPLETED)
-            for fut in done:
-                v = inflight.pop(fut)
-                stats.per_sweep_s[v.name] = fut.result()
-                stats.measured += 1
-                if progress:
-                    progress("sweep-done", v.name)
-        refill()
-
-    def on_point(plan, p, *_):
-        if progress:
-            progress("point", (plan.name, p.index + 1, plan.points[-1].index + 1,
-                               p.frequency_hz))
-        harvest(0)
-        checkpoint()
-
-    try:
-        refill()
-        while queue or inflight:
-            if queue and participate:   # this process measures the next variant itself
-                v = queue.popleft()
-                ts = time.perf_counter()
-                if progress:
-                    progress("sweep-start", v.name)
-                measure_variant(v.table, str(folder), progress=on_point)
-                stats.per_sweep_s[v.name] = time.perf_counter() - ts
-                stats.measured += 1
-                if progress:
-                    progress("sweep-done", v.name)
-            else:
-                harvest(min(max(due_in(), 0.05), CHECKPOINT_S))
-            checkpoint()
-    except BaseException:
-        # Ctrl-C or a failed sweep: start nothing more; running sweeps stop at their next
-        # point (partial), and the pool is waited for
-        stop.set()
-        for fut in inflight:
-            fut.cancel()
-        raise
-    finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
-        for k, val in saved_env.items():
-            if val is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = val
-
-
-def _append_to(folder: Path):
-    def append(name: str, record) -> None:
-        with Journal(folder / f"{name}.rec") as j:
-            j.append(record)
-    return append
-
-
-def _dask_client(scheduler: str):
-    """A client of the Dask scheduler at ``scheduler`` (connected before anything is
-    written, so a wrong address is a one-line error)."""
-    try:
-        from distributed import Client
-    except ImportError:
-        raise ConfigError("--executor dask needs the dask extra: pip install 'sinelab[dask]'") from None
-    try:
-        return Client(scheduler, timeout="10s")
-    except (OSError, TimeoutError, ValueError) as exc:
-        raise ConfigError(f"--scheduler {scheduler!r}: cannot connect to a Dask scheduler "
-                          f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
-
-
-def _run_dask(todo, folder, client, progress, checkpoint, stats) -> None:
-    from distributed import as_completed
-
-    futs = {}
-    for v in todo:
-        # what the journals hold decides what the worker measures (as measure_variant)
-        full = {s: sweep_state(folder, s) for s in v.sweep_names()}
-        _end_full_sweeps(v.config.plans(), full, _append_to(folder))
-        states = {s: {"complete": st["complete"], "points": len(st["points"])}
-                  for s, st in full.items() if st["begin"] is not None}
-        futs[client.submit(collect_variant, v.table, states, pure=False)] = \
-            (v, time.perf_counter())
-        if progress:
-            progress("sweep-start", v.name)
-    try:
-        done = as_completed(list(futs))
-    except BaseException:
-        client.cancel(list(futs))
-        raise
-    for fut in done:
-        v, ts = futs[fut]
-        try:
-            result = fut.result()
-        except BaseException:   # Ctrl-C or a failed sweep: the cluster stops the rest
-            client.cancel(list(futs))
-            raise
-        points = result["points"]
-        sink = JournalSink(folder, v, layout=result["layout"], attrs=result["attrs"])
-        try:
-            for plan in v.config.plans():
-                if plan.name not in points:
-                    continue   # complete already
-                sink.begin(plan)
-                for p in points[plan.name]:
-                    sink.point(plan, p)
-                sink.end(plan, "complete")
-        finally:
-            sink.close()
-        stats.per_sweep_s[v.name] = time.perf_counter() - ts
-        stats.measured += 1
-        if progress:
-            progress("sweep-done", v.name)
-        checkpoint()
-
-
-# -- the output file ------------------------------------------------------------------
-
-_PREDICTIONS: dict[str, list] = {}
-
-
-def _predictions(v: Variant):
-    """DF predictions of a variant's sweeps (cached: they are deterministic)."""
-    if v.key not in _PREDICTIONS:
-        from sinelab.identify.predict import predict_plan
-        from sinelab.instruments import open_instrument
-
-        with open_instrument(v.config.instrument) as inst:
-            _PREDICTIONS[v.key] = [(plan, predict_plan(inst, plan, v.config.responses)[0])
-                                   for plan in v.config.plans()]
-    return _PREDICTIONS[v.key]
-
-
-def rebuild(campaign: Campaign, output) -> int:
-    """Write ``output`` from the journals, whole, atomically; returns the points in it.
-
-    Sweeps whose journal is complete and which the previous output already holds, complete
-    and of the same variant key, are copied from it as they are (HDF5 object copy) instead
-    of being written again point by point: a complete journal never changes, so the copy
-    is what a fresh write would give, and a rebuild costs about the sweeps still running.
-    """
-    import numpy as np
-
-    from sinelab.data.store import software_version, utc_now, write_atomically
-
-    folder = journal_dir(output)
-    rows = []
-    total = [0]
-
-    def write(store):
-        old = _previous_output(output)
-        try:
-            _write_campaign(store, old)
-        finally:
-            if old is not None:
-                old.close()
-
-    def copied(f, old, name: str, key: str, n: int | None) -> bool:
-        """Copy sweep ``name`` from the previous output if it is there complete, of the same
-        variant key (and with ``n`` points when given)."""
-        if old is None or name not in old.get("sweeps", {}):
-            return False
-        og = old["sweeps"][name]
-        if (og.attrs.get("status") != "complete" or og.attrs.get("variant_key") != key
-                or (n is not None and int(og.attrs.get("points_written", -1)) != n)):
-            return False
-        sweeps = f.require_group("sweeps")
-        f.copy(og, sweeps, name=name)
-        sweeps[name].attrs["created_index"] = len(sweeps) - 1
-        return True
-
-    def _write_campaign(store, old):
-        f = store.file
-        g = f.create_group("campaign")
-        g.attrs.update({"name": campaign.name, "campaign_toml": campaign.source,
-                        "campaign_path": str(campaign.path or ""),
-                        "description": campaign.description, "predict": campaign.predict,
-                        "software_version": software_version(), "updated_utc": utc_now()})
-        for v in campaign.variants:
-            all_complete = True
-            for s in v.sweep_names():
-                st = _sweep_summary(folder, s)
-                begin = st["begin"]
-                n = st["n"]
-                all_complete &= st["complete"]
-                status = "complete" if st["complete"] else ("partial" if begin else "pending")
-                rows.append({"variant": v.name, "sweep": s, "status": status,
-                             "points": n,
-                             "planned": begin["points_planned"] if begin else
-                             len(next(p for p in v.plans if p.name == s).points),
-                             "started_utc": begin["started_utc"] if begin else "",
-                             "finished_utc": st["finished_utc"],
-                             "params": json.dumps(dict(v.overrides), default=str)})
-                if begin is None or begin.get("layout") is None:
-                    continue
-                total[0] += n
-                if st["complete"] and copied(f, old, s, v.key, n):
-                    continue
-                points = st["points"] if st["points"] is not None else \
-                    sweep_state(folder, s)["points"][:n]
-                w = store.create_sweep(s, begin["layout"], points_planned=begin["points_planned"],
-                                       attrs=dict(begin["attrs"], campaign=campaign.name,
-                                                  started_utc=begin["started_utc"],
-                                                  variant_key=v.key))
-                for p in points:
-                    w.append(p)
-                w.finish("complete" if st["complete"] else "partial")
-            if campaign.predict and all_complete:
-                names = [f"{s}-pred" for s in v.sweep_names()]
-                if all(copied(f, old, name, v.key, None) for name in names):
-                    continue
-                for name in names:   # some copied, some not: write them all afresh
-                    if name in f["sweeps"]:
-                        del f["sweeps"][name]
-                from dataclasses import replace as _replace
-
-                from sinelab.identify.predict import PREDICTION_EXTRA
-                from sinelab.instruments import open_instrument
-
-                from .measure import layout_for
-
-                with open_instrument(v.config.instrument) as inst:
-                    layout = _replace(layout_for(inst, v.config), flags=(), extra=PREDICTION_EXTRA)
-                for plan, points in _predictions(v):
-                    w = store.create_sweep(f"{plan.name}-pred", layout, points_planned=len(points),
-                                           attrs={"kind": "prediction", "model": "discrete",
-                                                  "method": "describing function",
-                                                  "variant": v.name, "campaign": campaign.name,
-                                                  "direction": plan.direction,
-                                                  "config_json": v.config.to_json(),
-                                                  "variant_key": v.key})
-                    for p in points:
-                        w.append(p)
-                    w.finish("complete")
-        idx = g.create_group("index")
-        for col in ("variant", "sweep", "status", "params", "started_utc", "finished_utc"):
-            idx.create_dataset(col, data=np.array([r[col] for r in rows], dtype=object),
-                               dtype=__import__("h5py").string_dtype())
-        for col in ("points", "planned"):
-            idx.create_dataset(col, data=np.array([r[col] for r in rows], dtype=np.int64))
-
-    write_atomically(output, write)
-    return total[0]
-
-
-def _previous_output(output):
-    """The current output, open read-only, to copy finished sweeps from (None if absent or
-    unreadable: then everything is written from the journals)."""
-    import h5py
-
-    from sinelab.data.store import FORMAT
-
-    out = Path(output)
-    try:
-        if not out.is_file() or not h5py.is_hdf5(out):
-            return None
-        f = h5py.File(out, "r")
-    except OSError:
-        return None
-    if f.attrs.get("format") != FORMAT or "sweeps" not in f:
-        f.close()
-        return None
-    return f
-
-
-#: summaries of complete journals by path: (size, mtime_ns, inode) -> summary
-_SUMMARIES: dict[str, tuple[tuple[int, int, int], dict[str, Any]]] = {}
-
-
-def _sweep_summary(folder: Path, sweep: str) -> dict[str, Any]:
-    """:func:`sweep_state` plus ``n`` (the point count); a complete journal, which never
-    changes, is read once per process and then summarised without its points
-    (``points`` None)."""
-    path = folder / f"{sweep}.rec"
-    try:
-        s = path.stat()
-        stamp = (s.st_size, s.st_mtime_ns, s.st_ino)
-    except OSError:
-        stamp = None
-    hit = _SUMMARIES.get(str(path))
-    if stamp is not None and hit is not None and hit[0] == stamp:
-        return hit[1]
-    st = sweep_state(folder, sweep)
-    st["n"] = len(st["points"])
-    if st["complete"] and stamp is not None:
-        _SUMMARIES[str(path)] = (stamp, dict(st, points=None))
-    return st
-
-
-def read_campaign_index(path):
-    """The campaign's index as a pandas DataFrame: one row per sweep, the variant's
-    overrides as columns, then group name, status, points."""
-    import pandas as pd
-
-    from sinelab.data.store import Store
-
-    with Store(path, "r") as s:
-        if "campaign" not in s.file:
-            raise StoreError(f"{path}: holds no campaign")
-        idx = s.file["campaign/index"]
-        cols = {k: [x.decode() if isinstance(x, bytes) else x for x in idx[k][()]]
-                for k in idx}
-    params = [json.loads(p) for p in cols.pop("params")]
-    df = pd.DataFrame(cols)
-    keys = sorted({k for p in params for k in p})
-    for k in keys:
-        df[k] = [p.get(k) for p in params]
-    return df[keys + ["variant", "sweep", "status", "points", "planned", "started_utc",
-                      "finished_utc"]]

@@ -1,0 +1,211 @@
+"""The campaign's HDF5 output: rebuilt whole from the journals and renamed into place
+(atomic; see :mod:`sinelab.sweep.campaign`), and its index read back as a DataFrame."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from sinelab.data.errors import ConfigError, StoreError
+
+from .campaign_journal import _sweep_summary, journal_dir, sweep_state
+
+if TYPE_CHECKING:
+    from .campaign import Campaign, Variant
+
+_PREDICTIONS: dict[tuple[str, str], list] = {}
+
+
+def _predictions(v: Variant, predictor):
+    """``predictor``'s predictions of a variant's sweeps (cached: they are deterministic)."""
+    key = (v.key, repr(predictor))
+    if key not in _PREDICTIONS:
+        from sinelab.instruments import open_instrument
+
+        with open_instrument(v.config.instrument) as inst:
+            _PREDICTIONS[key] = [(plan, predictor(inst, plan, v.config.responses))
+                                 for plan in v.config.plans()]
+    return _PREDICTIONS[key]
+
+
+def rebuild(campaign: Campaign, output, predictor=None) -> int:
+    """Write ``output`` from the journals, whole, atomically; returns the points in it.
+
+    With ``campaign.predict``, every complete variant's sweeps also get ``predictor``'s
+    prediction stored beside them as ``SWEEP-pred`` (see
+    :class:`sinelab.identify.predict.PlanPredictor`).
+
+    Sweeps whose journal is complete and which the previous output already holds, complete
+    and of the same variant key, are copied from it as they are (HDF5 object copy) instead
+    of being written again point by point: a complete journal never changes, so the copy
+    is what a fresh write would give, and a rebuild costs about the sweeps still running.
+    """
+    import numpy as np
+
+    from sinelab.data.store import software_version, utc_now, write_atomically
+
+    if campaign.predict and predictor is None:
+        raise ConfigError(f"campaign {campaign.name!r}: predict = true needs a predictor "
+                          "(from Python: predictor=sinelab.identify.predict.PlanPredictor())")
+    folder = journal_dir(output)
+    rows = []
+    total = [0]
+
+    def write(store):
+        old = _previous_output(output)
+        try:
+            _write_campaign(store, old)
+        finally:
+            if old is not None:
+                old.close()
+
+    def copied(f, old, name: str, key: str, n: int | None) -> bool:
+        """Copy sweep ``name`` from the previous output if it is there complete, of the same
+        variant key (and with ``n`` points when given)."""
+        if old is None or name not in old.get("sweeps", {}):
+            return False
+        og = old["sweeps"][name]
+        if (og.attrs.get("status") != "complete" or og.attrs.get("variant_key") != key
+                or (n is not None and int(og.attrs.get("points_written", -1)) != n)):
+            return False
+        sweeps = f.require_group("sweeps")
+        f.copy(og, sweeps, name=name)
+        sweeps[name].attrs["created_index"] = len(sweeps) - 1
+        return True
+
+    def _write_campaign(store, old):
+        f = store.file
+        g = f.create_group("campaign")
+        g.attrs.update({"name": campaign.name, "campaign_toml": campaign.source,
+                        "campaign_path": str(campaign.path or ""),
+                        "description": campaign.description, "predict": campaign.predict,
+                        "software_version": software_version(), "updated_utc": utc_now()})
+        for v in campaign.variants:
+            all_complete = True
+            for s in v.sweep_names():
+                st = _sweep_summary(folder, s)
+                begin = st["begin"]
+                n = st["n"]
+                all_complete &= st["complete"]
+                status = "complete" if st["complete"] else ("partial" if begin else "pending")
+                rows.append({"variant": v.name, "sweep": s, "status": status,
+                             "points": n,
+                             "planned": begin["points_planned"] if begin else
+                             len(next(p for p in v.plans if p.name == s).points),
+                             "started_utc": begin["started_utc"] if begin else "",
+                             "finished_utc": st["finished_utc"],
+                             "params": json.dumps(dict(v.overrides), default=str)})
+                if begin is None or begin.get("layout") is None:
+                    continue
+                total[0] += n
+                if st["complete"] and copied(f, old, s, v.key, n):
+                    continue
+                points = st["points"] if st["points"] is not None else \
+                    sweep_state(folder, s)["points"][:n]
+                w = store.create_sweep(s, begin["layout"], points_planned=begin["points_planned"],
+                                       attrs=dict(begin["attrs"], campaign=campaign.name,
+                                                  started_utc=begin["started_utc"],
+                                                  variant_key=v.key))
+                for p in points:
+                    w.append(p)
+                w.finish("complete" if st["complete"] else "partial")
+            if campaign.predict and all_complete:
+                names = [f"{s}-pred" for s in v.sweep_names()]
+                if all(copied(f, old, name, v.key, None) for name in names):
+                    continue
+                for name in names:   # some copied, some not: write them all afresh
+                    if name in f["sweeps"]:
+                        del f["sweeps"][name]
+                from dataclasses import replace as _replace
+
+                from sinelab.instruments import open_instrument
+
+                from .measure import layout_for
+
+                with open_instrument(v.config.instrument) as inst:
+                    layout = _replace(layout_for(inst, v.config), flags=(), extra=predictor.extra)
+                for plan, points in _predictions(v, predictor):
+                    w = store.create_sweep(f"{plan.name}-pred", layout, points_planned=len(points),
+                                           attrs={**predictor.attrs,
+                                                  "variant": v.name, "campaign": campaign.name,
+                                                  "direction": plan.direction,
+                                                  "config_json": v.config.to_json(),
+                                                  "variant_key": v.key})
+                    for p in points:
+                        w.append(p)
+                    w.finish("complete")
+        idx = g.create_group("index")
+        for col in ("variant", "sweep", "status", "params", "started_utc", "finished_utc"):
+            idx.create_dataset(col, data=np.array([r[col] for r in rows], dtype=object),
+                               dtype=__import__("h5py").string_dtype())
+        for col in ("points", "planned"):
+            idx.create_dataset(col, data=np.array([r[col] for r in rows], dtype=np.int64))
+
+    write_atomically(output, write)
+    return total[0]
+
+
+def _previous_output(output):
+    """The current output, open read-only, to copy finished sweeps from (None if absent or
+    unreadable: then everything is written from the journals)."""
+    import h5py
+
+    from sinelab.data.store import FORMAT
+
+    out = Path(output)
+    try:
+        if not out.is_file() or not h5py.is_hdf5(out):
+            return None
+        f = h5py.File(out, "r")
+    except OSError:
+        return None
+    if f.attrs.get("format") != FORMAT or "sweeps" not in f:
+        f.close()
+        return None
+    return f
+
+
+def read_campaign_index(path):
+    """The campaign's index as a pandas DataFrame: one row per sweep, the variant's
+    overrides as columns, then group name, status, points."""
+    import pandas as pd
+
+    from sinelab.data.store import Store
+
+    with Store(path, "r") as s:
+        if "campaign" not in s.file:
+            raise StoreError(f"{path}: holds no campaign")
+        idx = s.file["campaign/index"]
+        cols = {k: [x.decode() if isinstance(x, bytes) else x for x in idx[k][()]]
+                for k in idx}
+    params = [json.loads(p) for p in cols.pop("params")]
+    df = pd.DataFrame(cols)
+    keys = sorted({k for p in params for k in p})
+    for k in keys:
+        df[k] = [p.get(k) for p in params]
+    return df[keys + ["variant", "sweep", "status", "points", "planned", "started_utc",
+                      "finished_utc"]]
+
+
+def campaign_summary(f) -> dict | None:
+    """What ``sweep show`` says about a campaign file (an open h5py File): name, counts of
+    variants, sweeps by status and points, the varied parameters; None if not a campaign."""
+    if "campaign" not in f or "index" not in f["campaign"]:
+        return None
+    g = f["campaign"]
+    idx = g["index"]
+
+    def col(k):
+        return [x.decode() if isinstance(x, bytes) else x for x in idx[k][()]]
+
+    status = col("status")
+    params = [json.loads(p) for p in col("params")]
+    return {"name": str(g.attrs.get("name", "")), "variants": len(set(col("variant"))),
+            "sweeps": len(status),
+            "by_status": {k: status.count(k) for k in ("complete", "partial", "pending")},
+            "points": int(sum(idx["points"][()])), "planned": int(sum(idx["planned"][()])),
+            "varied": sorted({k for p in params for k in p}),
+            "predict": bool(g.attrs.get("predict", False)),
+            "updated_utc": str(g.attrs.get("updated_utc", ""))}
+
