@@ -87,6 +87,31 @@ def predict_plan(instrument, plan, responses, *, model: str = "discrete"):
     return points, sol
 
 
+class PlanPredictor:
+    """The DF prediction of one sweep plan, as campaigns store it beside each sweep.
+
+    ``sinelab.sweep`` never imports ``identify`` (the dependency runs the other way), so a
+    campaign with ``predict = true`` is given its predictor: ``sweep campaign`` passes
+    ``PlanPredictor()``; from Python, ``run_campaign(..., predictor=PlanPredictor())``.
+    Calling it gives the FRFPoints of :func:`predict_plan`; ``extra`` is their
+    diagnostics layout and ``attrs`` what the stored prediction sweep is labelled with.
+    """
+
+    extra = PREDICTION_EXTRA
+
+    def __init__(self, model: str = "discrete"):
+        if model not in ("discrete", "continuous"):
+            raise ConfigError(f"model = {model!r}: must be 'discrete' or 'continuous'")
+        self.model = model
+        self.attrs = {"kind": "prediction", "model": model, "method": "describing function"}
+
+    def __repr__(self) -> str:
+        return f"PlanPredictor(model={self.model!r})"
+
+    def __call__(self, instrument, plan, responses) -> list[FRFPoint]:
+        return predict_plan(instrument, plan, responses, model=self.model)[0]
+
+
 def _linear(loop, program, f, exc, model):
     """A loop without nonlinearity: solved with a zero describing function, so the only
     solution is the linear response (``nl_amplitude`` is then the excitation's)."""

@@ -174,10 +174,20 @@ def show(file):
     from sinelab.data.store import Store
     from sinelab.data.timeseries import simulation_summaries
 
+    from .campaign_output import campaign_summary
+
     with Store(file, "r") as s:
         rows = s.summaries()
         sims = simulation_summaries(s.file)
         drops = dropout_summaries(s.file)
+        camp = campaign_summary(s.file)
+    if camp is not None:
+        st = camp["by_status"]
+        click.echo(f"campaign {camp['name']}: {camp['variants']} variants, {camp['sweeps']} "
+                   f"sweeps ({st['complete']} complete, {st['partial']} partial, "
+                   f"{st['pending']} pending), {camp['points']}/{camp['planned']} points, "
+                   f"varied: {', '.join(camp['varied']) or '-'}, predictions: "
+                   f"{'yes' if camp['predict'] else 'no'}, updated {camp['updated_utc']}")
     if not rows and not sims and not drops:
         click.echo(f"{file}: no sweeps")
     for d in rows:
@@ -477,8 +487,14 @@ def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, q
             state["last"] = now
 
     try:
+        predictor = None
+        if camp.predict:
+            from sinelab.identify.predict import PlanPredictor
+
+            predictor = PlanPredictor()
         stats = run_campaign(camp, output, resume=resume, overwrite=force, jobs=jobs,
-                             executor=executor, scheduler=scheduler, progress=progress)
+                             executor=executor, scheduler=scheduler, progress=progress,
+                             predictor=predictor)
     except KeyboardInterrupt:
         click.echo(f"\ninterrupted: every finished point is kept ({state['saved']} in {output}, "
                    f"all in {journal_dir(output).name}); continue with --resume", err=True)

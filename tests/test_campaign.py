@@ -717,6 +717,9 @@ def test_index_table_and_show(runner, tmp_path):
             np.testing.assert_array_equal(g["amplitude"][()], row["excitation.amplitude"])
     shown = runner.invoke(main, ["show", str(out)])
     assert shown.exit_code == 0, shown.output
+    assert shown.stdout.splitlines()[0].startswith(
+        "campaign grid: 4 variants, 4 sweeps (4 complete, 0 partial, 0 pending), 24/24 "
+        "points, varied: excitation.amplitude, settling.periods, predictions: no, updated 20")
     for n in names:
         assert re.search(rf"^{re.escape(n)}\s+measurement\s+complete\s+6/6", shown.stdout, re.M)
 
@@ -801,3 +804,65 @@ def test_shipped_heertjes2006_campaign_loads():
         "nominal-9mN": (10.0, 2e-8, 0.009), "delta-1e-8-3mN": (10.0, 1e-8, 0.003),
         "delta-5e-8-3mN": (10.0, 5e-8, 0.003), "delta-1e-7-3mN": (10.0, 1e-7, 0.003)}
     assert all(len(v.config.plans()[0].points) == 80 for v in c.variants)
+
+
+# --------------------------------------------------------------------------------------
+# predict = true: each sweep's DF prediction stored beside it
+# --------------------------------------------------------------------------------------
+
+PREDICT_CAMPAIGN = """
+name = "predicted"
+base = "drive.toml"
+predict = true
+[grid]
+"instrument.alpha" = [0.0, 10.0]
+"frequencies.points" = [5]
+"integration.min_s" = [0.0]
+"""
+
+
+def test_predict_true_stores_the_prediction_of_sweep_predict(tmp_path, runner):
+    """The campaign's SWEEP-pred groups equal what ``sweep predict`` writes for the same
+    resolved config (exactly: one computation), and for the linear variant (alpha = 0) the
+    prediction is the measured response within the measurement's own uncertainty (3 u +
+    1e-6 relative, an independent check of what was stored)."""
+    from sinelab.data.store import read_sweep
+    from sinelab.identify.predict import run_predictions
+
+    write(tmp_path, "drive.toml", DRIVE_SWEEP)
+    camp = write(tmp_path, "camp.toml", PREDICT_CAMPAIGN)
+    out = tmp_path / "camp.h5"
+    res = runner.invoke(main, ["campaign", str(camp), "-o", str(out), "-q"])
+    assert res.exit_code == 0, (res.output, res.exception)
+    c = load_campaign(camp)
+    with h5py.File(out, "r") as f:
+        names = sorted(f["sweeps"])
+        assert all(f["sweeps"][n].attrs["kind"] == "prediction" for n in names
+                   if n.endswith("-pred"))
+    assert names == sorted([s for v in c.variants for s in v.sweep_names()]
+                           + [f"{s}-pred" for v in c.variants for s in v.sweep_names()])
+    for v in c.variants:
+        alone = tmp_path / f"{v.name}-pred.h5"
+        run_predictions(v.config, alone)
+        for s in v.sweep_names():
+            got, want = read_sweep(out, f"{s}-pred"), read_sweep(alone, s)
+            for r in ("PS", "S"):
+                np.testing.assert_array_equal(got.responses[r].value, want.responses[r].value)
+            if v.config.instrument["alpha"] == 0.0:
+                meas = read_sweep(out, s)
+                for r in ("PS", "S"):
+                    m, p = meas.responses[r], got.responses[r]
+                    assert np.all(np.abs(m.value - p.value)
+                                  <= 3 * m.uncertainty + 1e-6 * np.abs(p.value)), r
+
+
+def test_predict_true_needs_a_predictor_from_python(tmp_path):
+    from sinelab.data.errors import ConfigError
+    from sinelab.sweep.campaign import run_campaign
+
+    write(tmp_path, "drive.toml", DRIVE_SWEEP)
+    c = load_campaign(write(tmp_path, "camp.toml", PREDICT_CAMPAIGN))
+    with pytest.raises(ConfigError, match="predict = true needs a predictor"):
+        run_campaign(c, tmp_path / "camp.h5")
+    assert not (tmp_path / "camp.h5").exists()
+    assert not journal_dir(tmp_path / "camp.h5").exists()
