@@ -49,7 +49,7 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from .errors import StoreError
+from .errors import ConfigError, StoreError
 from .frf import ChannelData, FRFDataset, FRFPoint, ResponseData, ResponseSpec
 
 FORMAT = "sinelab"
@@ -490,6 +490,30 @@ def write_atomically(path, write, *, append: bool = False) -> None:
     except BaseException:
         if tmp.exists():
             tmp.unlink()
+        raise
+
+
+def write_path_atomically(output, write, *, option: str = "--output") -> None:
+    """Write any file in one piece: ``write(tmp_path)`` writes a temporary file in the same
+    folder, which is then renamed over ``output`` (with the mode a plain ``open`` gives);
+    a crash or Ctrl-C leaves no half-written file. A missing folder is a ConfigError
+    naming ``option``."""
+    import tempfile
+
+    out = Path(output)
+    if not out.parent.is_dir():
+        raise ConfigError(f"{option} {output}: folder {out.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=out.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
         raise
 
 

@@ -230,28 +230,9 @@ def export(file, sweep_name, output, uncertainty):
 
 def _write_atomic(output, write) -> None:
     """Write via a temporary file in the same folder, so no half-written file remains."""
-    import os
-    import tempfile
-    from pathlib import Path
+    from sinelab.data.store import write_path_atomically
 
-    out = Path(output)
-    if not out.parent.is_dir():
-        from sinelab.data.errors import ConfigError
-
-        raise ConfigError(f"--output {output}: folder {out.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=out.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        # mkstemp creates the file 0600; give it the mode a plain open() would (umask)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    write_path_atomically(output, write)
 
 
 @main.command()
@@ -501,6 +482,38 @@ def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, q
         sys.exit(130)
     click.echo(f"wrote campaign {camp.name} to {output}: {stats.measured} variants measured, "
                f"{stats.skipped} already complete, {stats.points} points, {_fmt_s(stats.wall_s)}")
+
+
+@main.command()
+@click.argument("files", nargs=-1, required=True)
+@click.option("-o", "--output", required=True, help="Report file to write (.html or .pdf).")
+@click.option("--format", "fmt", type=click.Choice(["html", "pdf"]), default=None,
+              help="Output format (default: from the suffix, else html).")
+@click.option("--figures", "figures_dir", default=None,
+              help="Also write each figure into this folder (created if missing).")
+@click.option("--figure-format", type=click.Choice(["svg", "png"]), default="svg",
+              show_default=True, help="Image format of --figures.")
+@click.option("--tolerance-db", type=float, default=1.0, show_default=True,
+              help="Verdict: worst magnitude difference allowed, dB.")
+@click.option("--tolerance-deg", type=float, default=10.0, show_default=True,
+              help="Verdict: worst phase difference allowed, deg.")
+@click.option("--thd-max", type=float, default=0.1, show_default=True,
+              help="Describing-function validity: THD limit of the nonlinearity's input.")
+@click.option("--title", default=None, help="Report title (default: the campaign's name).")
+def report(files, output, fmt, figures_dir, figure_format, tolerance_db, tolerance_deg,
+           thd_max, title):
+    """Measured against predicted, from FILES (campaigns, sweeps with their NAME-pred
+    predictions, dropout studies, simulations): one self-contained HTML file (figures
+    inline as SVG) or a PDF."""
+    from sinelab.identify.report import build_report
+    from sinelab.identify.report_html import write_report
+
+    rep = build_report(files, title=title, thd_max=thd_max, tolerance_db=tolerance_db,
+                       tolerance_deg=tolerance_deg)
+    res = write_report(rep, output, fmt=fmt, figures_dir=figures_dir,
+                       figure_format=figure_format)
+    extra = f" and {len(res['files']) - 1} figure files in {figures_dir}" if figures_dir else ""
+    click.echo(f"wrote {output}: {len(rep.curves)} curves, {res['figures']} figures{extra}")
 
 
 @main.command()
