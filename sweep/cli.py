@@ -9,6 +9,7 @@ inside the commands, so ``sweep --help`` stays fast.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 
@@ -36,7 +37,9 @@ def main() -> None:
     Measure with `sweep run CONFIG.toml -o OUT.h5`, inspect with `sweep show`, `sweep
     plot` and `sweep export`; `sweep plan` prints a plan without measuring; `sweep demo`
     runs the whole chain on the built-in simulated system; `sweep simulate` runs a
-    time-domain scenario (sine, shock, black dot) on a simulator.
+    time-domain scenario (sine, shock, black dot) on a simulator; `sweep campaign` many
+    sweeps; `sweep report` compares measured with predicted; `sweep reproduce
+    heertjes2006` reproduces the reference paper.
     """
 
 
@@ -414,20 +417,26 @@ def dropout_command(config, output, append, force, quiet):
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
 def campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet):
     """Measure every variant of CAMPAIGN (TOML) into one HDF5 file; crash-proof, resumable."""
-    import os
-
     if resume and force:
         raise click.UsageError("--resume and --force exclude each other")
-    # One BLAS thread in every process of a campaign, set before numpy is first imported:
-    # the thread count changes the last bit of a demodulated result, and one thread is what
-    # pool workers and Dask workers run, so every executor gives the same sweeps bit for
-    # bit (and N processes on N cores do not oversubscribe them). Restored afterwards.
+    with _one_blas_thread():
+        _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet)
+
+
+@contextlib.contextmanager
+def _one_blas_thread():
+    """One BLAS thread in every process of a campaign, set before numpy is first imported:
+    the thread count changes the last bit of a demodulated result, and one thread is what
+    pool workers and Dask workers run, so every executor gives the same sweeps bit for
+    bit (and N processes on N cores do not oversubscribe them). Restored afterwards."""
+    import os
+
     blas = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
     saved_env = {k: os.environ.get(k) for k in blas}
     for k in blas:
         os.environ.setdefault(k, "1")
     try:
-        _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet)
+        yield
     finally:
         for k, v in saved_env.items():
             if v is None:
@@ -514,6 +523,68 @@ def report(files, output, fmt, figures_dir, figure_format, tolerance_db, toleran
                        figure_format=figure_format)
     extra = f" and {len(res['files']) - 1} figure files in {figures_dir}" if figures_dir else ""
     click.echo(f"wrote {output}: {len(rep.curves)} curves, {res['figures']} figures{extra}")
+
+
+@main.command()
+@click.argument("paper", type=click.Choice(["heertjes2006"]))
+@click.option("-o", "--output-dir", required=True,
+              help="Folder for the files and report.html (created if missing).")
+@click.option("-j", "--jobs", type=int, default=2, show_default=True,
+              help="Worker processes for the campaign.")
+@click.option("--force", is_flag=True, help="Measure everything again (default: reuse what "
+              "the folder holds from an earlier run with the same settings).")
+@click.option("--points", type=int, default=None,
+              help="Frequency points per sweep and dropout study (a quick look, not the "
+                   "paper's grid; default as shipped).")
+@click.option("--pdf", is_flag=True, help="Also write report.pdf.")
+def reproduce(paper, output_dir, jobs, force, points, pdf):
+    """Reproduce a paper on the simulated instruments: PAPER = heertjes2006 runs the shipped
+    campaign of Heertjes et al. (2006) with its predictions, the dropout study and the time
+    series, and writes report.html with the paper's figures, Table I and its numbers."""
+    from pathlib import Path
+
+    from sinelab.data.errors import ConfigError
+
+    out = Path(output_dir)
+    if not out.parent.is_dir():
+        raise ConfigError(f"--output-dir {output_dir}: folder {out.parent} does not exist")
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--output-dir {output_dir}: not a folder")
+    t0 = time.perf_counter()
+
+    def progress(stage, info):
+        if isinstance(info, dict) and info.get("event") in ("start", "resume", "reused",
+                                                           "finished"):
+            ev = info["event"]
+            extra = f" in {_fmt_s(info['wall_s'])}" if "wall_s" in info else ""
+            click.echo(f"{paper}: {stage} {ev}{extra}", err=True)
+
+    with _one_blas_thread():
+        from sinelab.identify.paper import heertjes2006_report
+        from sinelab.identify.report_html import write_report
+        from sinelab.identify.reproduce import run_heertjes2006
+
+        try:
+            rep = run_heertjes2006(out, jobs=jobs, progress=progress, force=force,
+                                   points=points, dropout_points=points)
+        except KeyboardInterrupt:
+            click.echo(f"\ninterrupted: what was measured is kept in {out}; run again to "
+                       "continue", err=True)
+            sys.exit(130)
+        report = heertjes2006_report(rep)
+        write_report(report, out / "report.html")
+        if pdf:
+            write_report(report, out / "report.pdf")
+    click.echo(f"{'figure':<16} {'quantity':<62} {'source':<9} {'reproduced':>11}  paper")
+    for t in rep.numbers:
+        q = t.quantity if len(t.quantity) <= 62 else t.quantity[:59] + "..."
+        click.echo(f"{t.figure:<16} {q:<62} {t.source:<9} {t.reproduced:>11.4g} {t.unit:<4} "
+                   f"{t.paper}{'' if t.agrees else '  (DIFFERS)'}")
+    agree = sum(t.agrees for t in rep.numbers)
+    note = "" if points is None else f" (quick run with {points} points: not the paper's grid)"
+    click.echo(f"wrote {out / 'report.html'}{' and report.pdf' if pdf else ''}: "
+               f"{agree}/{len(rep.numbers)} quantities agree with the paper{note}, "
+               f"{_fmt_s(time.perf_counter() - t0)}")
 
 
 @main.command()
