@@ -31,11 +31,25 @@ def _cd_drive(config: Mapping[str, Any]) -> Instrument:
     return CDDrive.from_config(config)
 
 
+def _soundcard(config: Mapping[str, Any]) -> Instrument:
+    from .soundcard import SoundCard
+
+    return SoundCard.from_config(config)
+
+
+def _daq(config: Mapping[str, Any]) -> Instrument:
+    from .daq import DAQ
+
+    return DAQ.from_config(config)
+
+
 #: kind -> factory taking the ``[instrument]`` table.
 KINDS: dict[str, Callable[[Mapping[str, Any]], Instrument]] = {
     "sim:lti": _lti,
     "sim:loop": _loop,
     "sim:cd-drive": _cd_drive,
+    "soundcard": _soundcard,
+    "daq": _daq,
 }
 
 

@@ -30,7 +30,12 @@ def layout_for(instrument, cfg: SweepConfig) -> SweepLayout:
         flags=tuple(instrument.flag_names) + ENGINE_FLAGS,
         harmonics=cfg.integration.harmonics,
         excitation_channel=cfg.excitation_channel,
-        excitation_unit=out.unit)
+        excitation_unit=out.unit,
+        extra=REPEATS_EXTRA if getattr(instrument, "repeat_flags", ()) else ())
+
+
+#: the per-point count of repetitions (instruments with repeat flags; see the scheduler)
+REPEATS_EXTRA = (("repeats", "i8", "1"),)
 
 
 def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: bool = False,

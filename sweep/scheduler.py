@@ -10,12 +10,26 @@ memory does not grow with the record length.
 
 Every point carries a steady-state check (:func:`sinelab.sweep.steady.integration_check`),
 whatever the settling mode; points that fail it are flagged ``settled = False``.
+
+Two instrument attributes serve hardware that streams through buffers (both optional,
+absent on the simulators):
+
+* ``record_delay_samples`` (D): the record returned by ``run`` lags the excitation block
+  by D samples (a sound card returns what it recorded D samples after it played the
+  block's first sample, so the next block is queued before the output runs dry). The
+  demodulation reference is delayed by D too, so the phasors are the response to the
+  excitation, and the settling stage is lengthened by D so no integration block holds
+  the previous point's response.
+* ``repeat_flags``: flags that invalidate a point (a sound card's ``input_overflow`` and
+  ``output_underflow``: the record has a gap); such a point is measured again, with a
+  fresh settling stage, up to :data:`MAX_REPEATS` times, and the number of repeats is
+  stored with it (``diagnostics/repeats``).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
@@ -27,6 +41,10 @@ from sinelab.instruments.base import Instrument
 from . import steady
 from .demod import BlockEstimate, Demodulator, combine
 from .plan import PointPlan, SweepPlan, ramp_blocks_for
+
+
+#: most repetitions of a point whose record a repeat flag invalidated
+MAX_REPEATS = 3
 
 
 class Sink(Protocol):
@@ -49,6 +67,7 @@ class RunStats:
     blocks: int = 0
     points: int = 0
     unsettled: int = 0
+    repeats: int = 0
     sweeps: list[str] = field(default_factory=list)
 
     @property
@@ -105,6 +124,8 @@ class Engine:
         self.progress = progress
         self.channels = tuple(c.name for c in instrument.channels)
         self.flag_names = tuple(instrument.flag_names)
+        self.record_delay = int(getattr(instrument, "record_delay_samples", 0) or 0)
+        self.repeat_flags = tuple(getattr(instrument, "repeat_flags", ()) or ())
         self.theta = 0.0
         self.stats = RunStats()
 
@@ -146,9 +167,13 @@ class Engine:
         flags = dict.fromkeys(self.flag_names, False)
         tol = plan.settling.tolerance
         nb = p.integration_blocks
-        first_check = p.settle_blocks_min + nb
+        # blocks whose record still holds the previous point's response (record delay)
+        lag = -(-self.record_delay // p.block_samples)
+        first_check = p.settle_blocks_min + lag + nb
         last = (p.settle_blocks_max if plan.settling.mode == "adaptive"
-                else p.settle_blocks_min) + nb
+                else p.settle_blocks_min) + lag + nb
+        # the record's first sample answers the excitation D samples earlier
+        lag_phase = 2.0 * np.pi * p.frequency_hz / fs * self.record_delay
         z_rows: list[np.ndarray] = []   # per block (C, H)
         dc_rows: list[np.ndarray] = []
         ss_rows: list[np.ndarray] = []
@@ -164,7 +189,7 @@ class Engine:
             data = rec.matrix if rec.matrix is not None else np.stack(
                 [rec.data[c] for c in self.channels])
             data = data.reshape(len(self.channels), chunk, p.block_samples)
-            est = dem.blocks(data, phases)
+            est = dem.blocks(data, phases - lag_phase if self.record_delay else phases)
             z_rows.extend(est.z)
             dc_rows.extend(est.dc)
             ss_rows.extend(est.residual_ss)
@@ -176,8 +201,9 @@ class Engine:
                 u_res = np.median(np.sqrt(ests.residual_ss / est.dof), axis=0) * est.unit_u[0] \
                     if est.dof > 0 else np.full(len(self.channels), np.nan)
             # the first block of a point also holds the non-modal part of the step
-            # (delay lines, feedthrough): leave it out of the transient fit
-            history = np.stack([z[:, 0] for z in z_rows[1:]])
+            # (delay lines, feedthrough): leave it out of the transient fit (and the
+            # blocks that still record the previous point)
+            history = np.stack([z[:, 0] for z in z_rows[1 + lag:]])
             settled, transient = steady.check(history, nb, u_res, tol)
             if settled or m >= last:
                 break
@@ -214,6 +240,18 @@ class Engine:
             integration_s=p.integration_blocks * p.block_samples / fs,
             settle_blocks=settle, flags=flags)
 
+    def _measure_valid(self, plan: SweepPlan, p: PointPlan) -> FRFPoint:
+        """:meth:`measure_point`, again while a repeat flag invalidates the record."""
+        point = self.measure_point(plan, p)
+        if not self.repeat_flags:
+            return point
+        repeats = 0
+        while repeats < MAX_REPEATS and any(point.flags.get(f) for f in self.repeat_flags):
+            repeats += 1
+            self.stats.repeats += 1
+            point = self.measure_point(plan, p)
+        return replace(point, extra={**point.extra, "repeats": repeats})
+
     # -- whole runs ----------------------------------------------------------------------
     def run(self, plans: Sequence[SweepPlan], sink: Sink) -> RunStats:
         """Measure every plan in order on the running instrument, feeding ``sink``.
@@ -236,7 +274,7 @@ class Engine:
                         last_point = (plan, p)  # before the ramp-in: a failure there ramps out too
                         if i == 0 and k == 0:
                             self._ramp(plan, p, rising=True)
-                        point = self.measure_point(plan, p)
+                        point = self._measure_valid(plan, p)
                         sink.point(plan, point)
                         self.stats.points += 1
                         self.stats.unsettled += not point.settled
