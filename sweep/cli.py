@@ -39,7 +39,8 @@ def main() -> None:
     runs the whole chain on the built-in simulated system; `sweep simulate` runs a
     time-domain scenario (sine, shock, black dot) on a simulator; `sweep campaign` many
     sweeps; `sweep report` compares measured with predicted; `sweep reproduce
-    heertjes2006` reproduces the reference paper.
+    heertjes2006` reproduces the reference paper; `sweep devices` lists sound cards and
+    DAQ devices.
     """
 
 
@@ -625,6 +626,69 @@ def demo(output_dir):
     click.echo(f"largest deviation from the exact response: {err_db:.2g} dB, {err_deg:.2g} deg "
                f"(noise_rms = {inst.get('noise_rms', 0)})")
     click.echo(f"next: sweep show {h5}; sweep export {h5} -o demo.csv; sweep plan {path}")
+
+
+def _channel_span(names) -> str:
+    """``ai0..ai15`` for a contiguous run of channels, else the names."""
+    import re
+
+    parts = [re.fullmatch(r"([a-z]+)(\d+)", n) for n in names]
+    if names and all(parts) and len({m.group(1) for m in parts}) == 1:
+        nums = [int(m.group(2)) for m in parts]
+        if nums == list(range(nums[0], nums[0] + len(nums))) and len(nums) > 2:
+            return f"{names[0]}..{names[-1]}"
+    return ", ".join(names) or "-"
+
+
+def _audio_device_lines() -> list[str]:
+    """Sound cards as PortAudio (sounddevice) reports them; one line when unavailable."""
+    from sinelab.instruments.base import InstrumentUnavailable
+    from sinelab.instruments.soundcard import list_devices
+
+    try:
+        devs = list_devices()
+    except InstrumentUnavailable as exc:
+        return [f"audio: no audio devices: {exc}"]
+    if not devs:
+        return ["audio: PortAudio finds no devices"]
+    width = max(24, *(len(d["name"]) for d in devs))
+    lines = [f"audio devices (PortAudio, {len(devs)}):",
+             f"  {'#':>3}  {'name':<{width}}  {'host API':<18} {'in':>4} {'out':>4} "
+             f"{'default_hz':>10}"]
+    for d in devs:
+        lines.append(f"  {d['index']:>3}  {d['name']:<{width}}  {d['host_api']:<18} "
+                     f"{d['inputs']:>4} {d['outputs']:>4} {d['default_hz']:>10g}")
+    return lines
+
+
+def _daq_device_lines() -> list[str]:
+    """NI-DAQmx devices; one line without the driver or the nidaqmx package."""
+    from sinelab.instruments.base import InstrumentUnavailable
+    from sinelab.instruments.daq import DriverNotFound, list_devices
+
+    try:
+        version, devs = list_devices()
+    except DriverNotFound:
+        return ["NI-DAQmx driver not found: no DAQ devices"]
+    except InstrumentUnavailable:
+        return ["nidaqmx is not installed: no DAQ devices (pip install 'sinelab[daq]')"]
+    if not devs:
+        return [f"NI-DAQmx {version}: no DAQ devices"]
+    width = max(8, *(len(d.name) for d in devs))
+    lines = [f"DAQ devices (NI-DAQmx {version}, {len(devs)}):"]
+    for d in devs:
+        lines.append(f"  {d.name:<{width}}  {d.product_type:<16} {len(d.ai_channels):>3} AI "
+                     f"({_channel_span(d.ai_channels)})  {len(d.ao_channels):>3} AO "
+                     f"({_channel_span(d.ao_channels)})" + ("  simulated" if d.simulated else ""))
+    return lines
+
+
+@main.command()
+def devices():
+    """List the sound cards (PortAudio) and NI-DAQmx devices of this machine, for the
+    instrument.device key of kind = "soundcard" and kind = "daq" configs."""
+    for line in _audio_device_lines() + _daq_device_lines():
+        click.echo(line)
 
 
 if __name__ == "__main__":  # pragma: no cover
