@@ -440,7 +440,7 @@ def _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s,
         elif jobs > 1:
             from .campaign_exec import _run_pool
 
-            _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats)
+            _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats, campaign.name)
         else:
             for v in todo:
                 ts = time.perf_counter()

@@ -49,14 +49,14 @@ def _check_stop(*_) -> None:
         raise KeyboardInterrupt
 
 
-def _pool_measure(table: Mapping[str, Any], folder: str) -> float:
+def _pool_measure(table: Mapping[str, Any], folder: str, campaign_name: str) -> float:
     ts = time.perf_counter()
     _check_stop()
-    measure_variant(table, folder, progress=_check_stop)
+    measure_variant(table, folder, progress=_check_stop, campaign_name=campaign_name)
     return time.perf_counter() - ts
 
 
-def _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats) -> None:
+def _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats, campaign_name) -> None:
     """Worker processes measure the variants, each taking the next one when free.
 
     The workers run a one-thread BLAS (numpy's multi-threaded BLAS in N processes on N
@@ -95,7 +95,7 @@ def _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats) -> None:
     def refill() -> None:
         while queue and len(inflight) < workers:
             v = queue.popleft()
-            inflight[pool.submit(_pool_measure, v.table, str(folder))] = v
+            inflight[pool.submit(_pool_measure, v.table, str(folder), campaign_name)] = v
             if progress:
                 progress("sweep-start", v.name)
 
@@ -125,6 +125,7 @@ def _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats) -> None:
                 ts = time.perf_counter()
                 if progress:
                     progress("sweep-start", v.name)
+                # no fragment: the rebuild, in this process too, writes the sweep as fast
                 measure_variant(v.table, str(folder), progress=on_point)
                 stats.per_sweep_s[v.name] = time.perf_counter() - ts
                 stats.measured += 1

@@ -126,8 +126,11 @@ def _end_full_sweeps(plans, states, append) -> None:
             st["complete"] = True
 
 
-def measure_variant(table: Mapping[str, Any], folder: str, progress=None) -> str:
-    """Measure what one variant's journals lack (run in-process or in a worker)."""
+def measure_variant(table: Mapping[str, Any], folder: str, progress=None,
+                    campaign_name: str | None = None) -> str:
+    """Measure what one variant's journals lack (run in-process or in a worker); with
+    ``campaign_name``, each sweep completed here is also written as a fragment for the
+    output's rebuild (:func:`~sinelab.sweep.campaign_output.write_fragment`)."""
     from sinelab.instruments import open_instrument
 
     from .scheduler import Engine
@@ -154,6 +157,11 @@ def measure_variant(table: Mapping[str, Any], folder: str, progress=None) -> str
     finally:
         for j in journals.values():
             j.close()
+    if campaign_name is not None:
+        from .campaign_output import write_fragment
+
+        for plan in todo:
+            write_fragment(fold, plan.name, campaign_name, variant.key)
     return cfg.name
 
 

@@ -99,17 +99,12 @@ def rebuild(campaign: Campaign, output, predictor=None) -> int:
                 if begin is None or begin.get("layout") is None:
                     continue
                 total[0] += n
-                if st["complete"] and copied(f, old, s, v.key, n):
+                if st["complete"] and (copied(f, old, s, v.key, n)
+                                       or _copy_fragment(f, folder, s, v.key, n)):
                     continue
                 points = st["points"] if st["points"] is not None else \
                     sweep_state(folder, s)["points"][:n]
-                w = store.create_sweep(s, begin["layout"], points_planned=begin["points_planned"],
-                                       attrs=dict(begin["attrs"], campaign=campaign.name,
-                                                  started_utc=begin["started_utc"],
-                                                  variant_key=v.key))
-                for p in points:
-                    w.append(p)
-                w.finish("complete" if st["complete"] else "partial")
+                write_sweep(store, s, begin, points, st["complete"], campaign.name, v.key)
             if campaign.predict and all_complete:
                 names = [f"{s}-pred" for s in v.sweep_names()]
                 if all(copied(f, old, name, v.key, None) for name in names):
@@ -144,6 +139,58 @@ def rebuild(campaign: Campaign, output, predictor=None) -> int:
 
     write_atomically(output, write)
     return total[0]
+
+
+def write_sweep(store, name: str, begin, points, complete: bool, campaign_name: str,
+                key: str) -> None:
+    """One sweep of the output, from its journal's begin record and points."""
+    w = store.create_sweep(name, begin["layout"], points_planned=begin["points_planned"],
+                           attrs=dict(begin["attrs"], campaign=campaign_name,
+                                      started_utc=begin["started_utc"], variant_key=key))
+    for p in points:
+        w.append(p)
+    w.finish("complete" if complete else "partial")
+
+
+def fragment_path(folder: Path, sweep: str) -> Path:
+    return Path(folder) / f"{sweep}.h5"
+
+
+def write_fragment(folder, sweep: str, campaign_name: str, key: str) -> None:
+    """The sweep of a complete journal, written (atomically) into its own small file in
+    the journal folder, where it was measured: a pool worker does this beside the other
+    workers, and the rebuild then copies the group instead of writing it point by point.
+    A fragment is only ever a copy of its journal; a missing or unreadable one is simply
+    written from the journal."""
+    from sinelab.data.store import write_atomically
+
+    st = sweep_state(Path(folder), sweep)
+    begin = st["begin"]
+    if not st["complete"] or begin is None or begin.get("layout") is None:
+        return
+    write_atomically(fragment_path(folder, sweep), lambda store: write_sweep(
+        store, sweep, begin, st["points"], True, campaign_name, key))
+
+
+def _copy_fragment(f, folder: Path, sweep: str, key: str, n: int) -> bool:
+    import h5py
+
+    p = fragment_path(folder, sweep)
+    try:
+        if not p.is_file():
+            return False
+        with h5py.File(p, "r") as frag:
+            g = frag.get(f"sweeps/{sweep}")
+            if (g is None or g.attrs.get("status") != "complete"
+                    or g.attrs.get("variant_key") != key
+                    or int(g.attrs.get("points_written", -1)) != n):
+                return False
+            sweeps = f.require_group("sweeps")
+            f.copy(g, sweeps, name=sweep)
+            sweeps[sweep].attrs["created_index"] = len(sweeps) - 1
+            return True
+    except OSError:
+        return False
 
 
 def _previous_output(output):
