@@ -177,7 +177,17 @@ class Engine:
         z_rows: list[np.ndarray] = []   # per block (C, H)
         dc_rows: list[np.ndarray] = []
         ss_rows: list[np.ndarray] = []
-        chunk = first_check
+        if lag:
+            # the blocks whose record answers the previous point: played on their own,
+            # their flags (a clipped tail of the previous point) are not this point's, but
+            # for a stream fault (repeat flags), which may have cost this point samples
+            phases = (self.theta + dem.step * np.arange(lag)) % (2.0 * np.pi)
+            rec = self._play(plan.excitation_channel, dem.excitation_blocks(p.amplitude, phases))
+            self.theta = (self.theta + dem.step * lag) % (2.0 * np.pi)
+            for k in self.repeat_flags:
+                if rec.flags.get(k):
+                    flags[k] = True
+        chunk = first_check - lag
         while True:
             # play `chunk` blocks in one call and demodulate them together
             phases = (self.theta + dem.step * np.arange(chunk)) % (2.0 * np.pi)
@@ -201,14 +211,13 @@ class Engine:
                 u_res = np.median(np.sqrt(ests.residual_ss / est.dof), axis=0) * est.unit_u[0] \
                     if est.dof > 0 else np.full(len(self.channels), np.nan)
             # the first block of a point also holds the non-modal part of the step
-            # (delay lines, feedthrough): leave it out of the transient fit (and the
-            # blocks that still record the previous point)
-            history = np.stack([z[:, 0] for z in z_rows[1 + lag:]])
+            # (delay lines, feedthrough): leave it out of the transient fit
+            history = np.stack([z[:, 0] for z in z_rows[1:]])
             settled, transient = steady.check(history, nb, u_res, tol)
-            if settled or m >= last:
+            if settled or m + lag >= last:
                 break
             chunk = 1
-        settle = m - nb
+        settle = m + lag - nb
         pe = combine(ests)
 
         n_orders = plan.integration.harmonics + 1

@@ -9,6 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# The JACK server (dummy driver) and the device under test for the sound-card tests,
+# defined in jack_server.py: `jack` (session), `dut_client` (module), `dut` (function).
+# Imported here, once, so that all test modules share the one session server.
+from jack_server import dut_client_fixture, dut_fixture, jack_fixture  # noqa: F401
+
 
 def resonance_tf(fn_hz: float = 100.0, zeta: float = 0.01):
     """Numerator and denominator of wn^2 / (s^2 + 2 zeta wn s + wn^2)."""

@@ -104,12 +104,14 @@ def test_shipped_example_parses_to_its_toml(name):
         assert [q.index for q in p.points] == list(range(len(f)))
 
     if not cfg.instrument["kind"].startswith("sim:"):
-        # hardware (daq, soundcard): the keys are checked before the driver is looked for,
-        # so opening here fails for want of the hardware, not for a bad key
+        # hardware (daq, soundcard): the keys are checked before the driver or the device
+        # is looked for, so opening here fails for want of the hardware, not for a bad key
         from sinelab.instruments.base import InstrumentError
 
-        with pytest.raises(InstrumentError):
+        with pytest.raises((InstrumentError, ConfigError)) as info:
             open_instrument(cfg.instrument)
+        msg = str(info.value)
+        assert "NI-DAQmx" in msg or "instrument.device" in msg or "soundcard extra" in msg, msg
         return
     with open_instrument(cfg.instrument) as inst:  # the instrument keys are valid too
         assert inst.sample_rate_hz == cfg.sample_rate_hz
