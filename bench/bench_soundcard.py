@@ -26,7 +26,6 @@ sys.path.insert(0, str(HERE.parent / "tests"))
 
 
 def sweep_once(freewheel: bool, points: int = 100):
-    from scipy import signal
 
     from sinelab.data.frf import ResponseSpec
     from sinelab.instruments import open_instrument
