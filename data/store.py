@@ -471,26 +471,18 @@ def write_atomically(path, write, *, append: bool = False) -> None:
     file when ``append``), then renamed over ``path``. ``write(store)`` gets the open
     :class:`Store`. A crash or Ctrl-C leaves the old file (or none) untouched."""
     import shutil
-    import uuid
 
     out = Path(path)
-    tmp = out.parent / f".{out.name}.{uuid.uuid4().hex[:12]}.tmp"
-    try:
+
+    def fill(tmp) -> None:
         if append:
             shutil.copyfile(out, tmp)
-            store = Store(tmp, "a")
         else:
-            store = Store(tmp, "w")
-        with store:
+            os.remove(tmp)   # the empty placeholder: Store creates its own file
+        with Store(tmp, "a" if append else "w") as store:
             write(store)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, out)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
+
+    write_path_atomically(out, fill, option="output")
 
 
 def write_path_atomically(output, write, *, option: str = "--output") -> None:
@@ -503,7 +495,8 @@ def write_path_atomically(output, write, *, option: str = "--output") -> None:
     out = Path(output)
     if not out.parent.is_dir():
         raise ConfigError(f"{option} {output}: folder {out.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=out.suffix)
+    # .NAME.XXXX.tmp: what a campaign's clean-up after a kill looks for
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
     os.close(fd)
     try:
         write(tmp)
