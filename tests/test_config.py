@@ -111,7 +111,8 @@ def test_shipped_example_parses_to_its_toml(name):
         with pytest.raises((InstrumentError, ConfigError)) as info:
             open_instrument(cfg.instrument)
         msg = str(info.value)
-        assert "NI-DAQmx" in msg or "instrument.device" in msg or "soundcard extra" in msg, msg
+        assert any(w in msg for w in ("NI-DAQmx", "daq extra", "instrument.device",
+                                      "soundcard extra")), msg
         return
     with open_instrument(cfg.instrument) as inst:  # the instrument keys are valid too
         assert inst.sample_rate_hz == cfg.sample_rate_hz
