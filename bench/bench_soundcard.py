@@ -3,8 +3,8 @@ freewheel mode and in real time, and the wall time of the sound-card test suite.
 
 Uses the test infrastructure (tests/jack_server.py: jackd with the dummy driver, and the
 DUT client filtering channel 1, looping channel 2 back): 48 kHz, period 256, 100 log
-points 20 Hz .. 19 kHz, adaptive settling (tolerance 1e-5), integration 20 periods and at
-least 20 ms. Reports the wall time, the excitation time and the worst error against
+points 20 Hz .. 19 kHz, adaptive settling (tolerance 1e-5, at least 30 ms: ten time
+constants of the DUT's 1 kHz resonance), integration 20 periods and at least 20 ms. Reports the wall time, the excitation time and the worst error against
 freqz. The suite time is one `python -m pytest tests/test_jack.py tests/test_soundcard.py`.
 
 Run by hand (CI times nothing):  python bench/bench_soundcard.py [--repeats 3] [--no-suite]
@@ -25,7 +25,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 
 
-def sweep_once(freewheel: bool, points: int = 100):
+def sweep_once(freewheel: bool, points: int = 100, settle_min_s: float = 0.03):
 
     from sinelab.data.frf import ResponseSpec
     from sinelab.instruments import open_instrument
@@ -38,7 +38,8 @@ def sweep_once(freewheel: bool, points: int = 100):
     plans = make_plans(name="dut", sample_rate_hz=48000.0, excitation_channel="out",
                        frequency_hz=frequency_grid(start_hz=20, stop_hz=19000, points=points),
                        amplitude=0.05,
-                       settling=Settling(mode="adaptive", periods=10, tolerance=1e-5, max_s=1.0),
+                       settling=Settling(mode="adaptive", periods=10, min_s=settle_min_s,
+                                         tolerance=1e-5, max_s=1.0),
                        integration=Integration(periods=20, min_s=0.02, harmonics=3))
 
     class Sink:

@@ -52,11 +52,12 @@ class ListSink:
 
 
 def sweep(inst, *, points=30, amplitude=0.05, start=50.0, stop=12000.0, progress=None,
-          mode="adaptive"):
+          mode="adaptive", settle_min_s=0.0):
     plans = make_plans(name="dut", sample_rate_hz=RATE, excitation_channel="out",
                        frequency_hz=frequency_grid(start_hz=start, stop_hz=stop, points=points),
                        amplitude=amplitude,
-                       settling=Settling(mode=mode, periods=10, tolerance=1e-5, max_s=1.0),
+                       settling=Settling(mode=mode, periods=10, min_s=settle_min_s,
+                                         tolerance=1e-5, max_s=1.0),
                        integration=Integration(periods=20, min_s=0.02, harmonics=3))
     sink = ListSink()
     stats = Engine(inst, (ResponseSpec("H", "y/ref"),), progress).run(plans, sink)
@@ -88,6 +89,20 @@ def test_sweep_through_the_filter_matches_freqz(dut):
            if p.flags[k]]
     assert bad == []
     assert [p.extra["repeats"] for p in pts] == [0] * len(pts)
+
+
+def test_100_points_across_the_audio_band_match_freqz(dut):
+    """100 points 20 Hz..19 kHz in freewheel, settling at least 30 ms (ten time constants
+    of the DUT's resonance): every point within 1e-4 dB and 0.01 deg. (With only the
+    10-period minimum, the 1 kHz ringing left by a step to 9.5 kHz, off the excitation's
+    frequency, passes the steady-state check as noise at one point: 3e-3 dB.)"""
+    with open_card() as inst:
+        pts, _ = sweep(inst, points=100, start=20.0, stop=19000.0, settle_min_s=0.03)
+    f = np.array([p.frequency_hz for p in pts])
+    r = np.array([p.response["H"] for p in pts]) / truth(dut, f)
+    assert len(pts) == 100
+    assert np.abs(20 * np.log10(np.abs(r))).max() < 1e-4
+    assert np.abs(np.degrees(np.angle(r))).max() < 0.01
 
 
 def test_freewheel_runs_are_identical(dut):
