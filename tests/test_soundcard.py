@@ -20,6 +20,8 @@ from sinelab.data.frf import ResponseSpec
 from sinelab.sweep.plan import Integration, Settling, frequency_grid, make_plans
 from sinelab.sweep.scheduler import Engine
 
+from test_engine import ListSink
+
 RATE = 48000.0
 
 
@@ -37,20 +39,6 @@ def open_card(**changes):
     return open_instrument(instrument_table(**changes))
 
 
-class ListSink:
-    def __init__(self):
-        self.points = []
-
-    def begin(self, plan):
-        pass
-
-    def point(self, plan, point):
-        self.points.append(point)
-
-    def end(self, plan, status):
-        self.status = status
-
-
 def sweep(inst, *, points=30, amplitude=0.05, start=50.0, stop=12000.0, progress=None,
           mode="adaptive", settle_min_s=0.0):
     plans = make_plans(name="dut", sample_rate_hz=RATE, excitation_channel="out",
@@ -61,7 +49,7 @@ def sweep(inst, *, points=30, amplitude=0.05, start=50.0, stop=12000.0, progress
                        integration=Integration(periods=20, min_s=0.02, harmonics=3))
     sink = ListSink()
     stats = Engine(inst, (ResponseSpec("H", "y/ref"),), progress).run(plans, sink)
-    return sink.points, stats
+    return sink.points["dut"], stats
 
 
 def truth(dut, f):
