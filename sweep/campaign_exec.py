@@ -61,14 +61,15 @@ def _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats, campaign_
 
     The workers run a one-thread BLAS (numpy's multi-threaded BLAS in N processes on N
     cores spins for cores that are busy and made sweeps 2.5x slower). When this process
-    runs a one-thread BLAS too, it measures as one of the ``jobs``, between rebuilds: it
-    is warm (modules imported, kernels loaded) while a fresh worker takes about a second
-    to start, which is a whole simulated sweep."""
+    runs a one-thread BLAS too and no other thread, the ``jobs`` workers are forked from
+    it, warm, and write each finished sweep as a fragment; this process only rebuilds the
+    output (copying the fragments) and reports. When workers must be spawned instead
+    (they take about a second to start, a whole simulated sweep), this process measures
+    as one of the ``jobs``, between rebuilds."""
     import collections
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    participate = _BLAS_SINGLE
     queue = collections.deque(todo)
     inflight: dict[Any, Variant] = {}
     # A forked worker starts in milliseconds, warm (modules imported, kernels loaded); a
@@ -79,8 +80,9 @@ def _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats, campaign_
 
     from .campaign import HELD_LOCK_FDS
 
-    fork = (participate and threading.active_count() == 1
+    fork = (_BLAS_SINGLE and threading.active_count() == 1
             and "fork" in mp.get_all_start_methods())
+    participate = _BLAS_SINGLE and not fork
     ctx = mp.get_context("fork" if fork else "spawn")
     drop = tuple(HELD_LOCK_FDS) if fork else ()
     stop = ctx.Event()

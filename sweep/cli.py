@@ -476,6 +476,13 @@ def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, q
                     f"{state['saved']} points saved)")
             click.echo(("\r" + line.ljust(100)) if tty else line, nl=not tty, err=True)
             state["last"] = now
+        elif event == "saved" and state["done"] < len(camp.variants) and (
+                now - state["last"] >= (0.5 if tty else 2.0)):
+            # worker processes measure: the file's point count is the progress
+            line = (f"{camp.name}: {info} points saved ({state['done']}/{len(camp.variants)} "
+                    "variants done)")
+            click.echo(("\r" + line.ljust(100)) if tty else line, nl=not tty, err=True)
+            state["last"] = now
 
     try:
         predictor = None
