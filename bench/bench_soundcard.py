@@ -42,25 +42,14 @@ def sweep_once(freewheel: bool, points: int = 100, settle_min_s: float = 0.03):
                                          tolerance=1e-5, max_s=1.0),
                        integration=Integration(periods=20, min_s=0.02, harmonics=3))
 
-    class Sink:
-        pts = []
+    from test_engine import ListSink
 
-        def begin(self, plan):
-            pass
-
-        def point(self, plan, p):
-            self.pts.append(p)
-
-        def end(self, plan, status):
-            pass
-
-    sink = Sink()
-    sink.pts = []
+    sink = ListSink()
     t0 = time.perf_counter()
     with open_instrument(table) as inst:
         stats = Engine(inst, (ResponseSpec("H", "y/ref"),)).run(plans, sink)
     wall = time.perf_counter() - t0
-    return wall, stats, sink.pts
+    return wall, stats, sink.points["dut"]
 
 
 def main() -> None:

@@ -139,7 +139,6 @@ class SoundCard(InstrumentBase):
         self._out: list[np.ndarray] = []     # queued output chunks (float32, mono)
         self._out_off = 0                    # read offset into _out[0]
         self._out_frames = 0                 # frames played so far (silence included)
-        self._queued_at: list[tuple[int, int]] = []   # (stream index of a chunk, frames)
         self._in: list[np.ndarray] = []      # recorded chunks (frames, n_in)
         self._in_start = 0                   # stream index of _in[0][0]
         self._in_frames = 0                  # frames recorded so far
@@ -312,12 +311,8 @@ class SoundCard(InstrumentBase):
             self.counts["output_underflow"] += 1
             # the gap delays everything queued after it: keep the bookkeeping exact
             self._next += frames - k
-            self._shift_queued(frames - k)
         self._out_frames += frames
         return out
-
-    def _shift_queued(self, gap: int) -> None:
-        self._queued_at = [(s + gap, n) for s, n in self._queued_at]
 
     def _queue(self, block: np.ndarray) -> int:
         """Append ``block`` to the output; return the stream index of its first sample."""
@@ -327,7 +322,6 @@ class SoundCard(InstrumentBase):
                 self._next = max(self._next or 0, self._out_frames)
             start = self._next
             self._out.append(np.asarray(block, dtype=np.float32))
-            self._queued_at.append((start, block.shape[0]))
             self._next = start + block.shape[0]
             self._cond.notify_all()
             return start

@@ -120,30 +120,40 @@ def test_a_clipping_input_is_flagged(dut):
     assert (peak > 1.05).sum() >= 3 and quiet.sum() >= 2
 
 
-def test_an_output_beyond_full_scale_is_refused_before_playing(dut, tmp_path):
-    from sinelab.sweep.cli import main
-
-    cfg = tmp_path / "card.toml"
-    cfg.write_text(textwrap.dedent(f"""
+def write_card_config(path, *, amplitude: float, stop_hz: float, points: int):
+    """A `sweep run` config of the DUT through the sound card, reference looped back."""
+    path.write_text(textwrap.dedent(f"""
         name = "card"
         [instrument]
         kind = "soundcard"
         device = "dut"
         sample_rate_hz = {RATE}
         output = 1
+        loopback_output = 2
+        reference = "ref"
+        freewheel = true
         [instrument.inputs]
         y = 1
         ref = 2
         [excitation]
         channel = "out"
-        amplitude = 1.5
+        amplitude = {amplitude}
         [frequencies]
         start_hz = 100.0
-        stop_hz = 1000.0
-        points = 3
+        stop_hz = {stop_hz}
+        points = {points}
+        [integration]
+        periods = 10
         [responses]
         H = "y/ref"
         """))
+    return path
+
+
+def test_an_output_beyond_full_scale_is_refused_before_playing(dut, tmp_path):
+    from sinelab.sweep.cli import main
+
+    cfg = write_card_config(tmp_path / "card.toml", amplitude=1.5, stop_hz=1000.0, points=3)
     res = CliRunner().invoke(main, ["run", str(cfg), "-o", str(tmp_path / "o.h5")])
     assert res.exit_code == 2
     assert res.stderr.strip().splitlines() == [
@@ -181,32 +191,7 @@ def test_sweep_run_through_the_cli_stores_the_repeats(dut, tmp_path):
 
     from sinelab.sweep.cli import main
 
-    cfg = tmp_path / "card.toml"
-    cfg.write_text(textwrap.dedent(f"""
-        name = "card"
-        [instrument]
-        kind = "soundcard"
-        device = "dut"
-        sample_rate_hz = {RATE}
-        output = 1
-        loopback_output = 2
-        reference = "ref"
-        freewheel = true
-        [instrument.inputs]
-        y = 1
-        ref = 2
-        [excitation]
-        channel = "out"
-        amplitude = 0.2
-        [frequencies]
-        start_hz = 100.0
-        stop_hz = 5000.0
-        points = 5
-        [integration]
-        periods = 10
-        [responses]
-        H = "y/ref"
-        """))
+    cfg = write_card_config(tmp_path / "card.toml", amplitude=0.2, stop_hz=5000.0, points=5)
     res = CliRunner().invoke(main, ["run", str(cfg), "-o", str(tmp_path / "o.h5"), "-q"])
     assert res.exit_code == 0, (res.output, res.exception)
     with h5py.File(tmp_path / "o.h5", "r") as fh:
