@@ -280,3 +280,23 @@ def test_single_block_has_no_scatter_and_no_excess():
     assert not pe.excess.any()
     assert np.all(np.isnan(pe.u_scatter))
     np.testing.assert_array_equal(pe.u, pe.u_noise)
+
+
+@pytest.mark.parametrize("p", [0.5, 0.9, 0.99, 0.999])
+def test_chi2_quantile_equals_scipy(p):
+    """The numpy/math chi-square quantile against scipy.stats.chi2.ppf, rel 1e-12."""
+    from scipy.stats import chi2
+
+    from sinelab.sweep.demod import chi2_quantile
+
+    for dof in (1, 2, 3, 4, 5, 7, 10, 17, 40, 100, 399, 1000, 5000):
+        assert chi2_quantile(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-12), dof
+
+
+def test_chi2_quantile_refuses_bad_arguments():
+    from sinelab.sweep.demod import chi2_quantile
+
+    with pytest.raises(ValueError, match="p = 1.5"):
+        chi2_quantile(1.5, 3)
+    with pytest.raises(ValueError, match="dof = 0"):
+        chi2_quantile(0.5, 0)
