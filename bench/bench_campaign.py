@@ -112,9 +112,14 @@ def main():
         print(f"{'jobs':>4} {'process_s':>9} {'load_s':>7} {'campaign_s':>10} {'rebuild_s':>9} "
               f"{'rebuilds':>8} {'overhead/sweep_s':>16}")
         walls = {}
+        # --jobs 1 and --jobs 2 alternate, so that a slow spell of this shared machine
+        # falls on both
+        runs = {1: [], 2: []}
+        for _ in range(args.repeats):
+            for jobs in (1, 2):
+                runs[jobs].append(in_child("campaign", camp, tmp / f"{kind}-{jobs}.h5", jobs))
         for jobs in (1, 2):
-            rows = [in_child("campaign", camp, tmp / f"{kind}-{jobs}.h5", jobs)
-                    for _ in range(args.repeats)]
+            rows = runs[jobs]
             pw = statistics.median(w for _, w in rows)
             cw = statistics.median(r["campaign_s"] for r, _ in rows)
             walls[jobs] = (pw, cw)
@@ -122,8 +127,10 @@ def main():
             print(f"{jobs:4d} {pw:9.2f} {statistics.median(r['load_s'] for r, _ in rows):7.2f} "
                   f"{cw:10.2f} {statistics.median(r['rebuild_s'] for r, _ in rows):9.2f} "
                   f"{statistics.median(r['rebuilds'] for r, _ in rows):8.0f} {over:16.3f}")
+        ratio = statistics.median(a[1] / b[1] for a, b in zip(runs[1], runs[2]))
         print(f"speed-up --jobs 2 over --jobs 1: {walls[1][0] / walls[2][0]:.2f}x (process), "
-              f"{walls[1][1] / walls[2][1]:.2f}x (campaign); ideal on 2 cores 2x "
+              f"{walls[1][1] / walls[2][1]:.2f}x (campaign), median of the paired process "
+              f"ratios {ratio:.2f}x; ideal on 2 cores 2x "
               f"(load average now {os.getloadavg()[0]:.2f})")
 
 

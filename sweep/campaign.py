@@ -357,7 +357,8 @@ def run_campaign(campaign: Campaign, output, *, resume: bool = False, overwrite:
 
     ``progress(event, info)`` is called with ``("sweep-start", name)``,
     ``("point", (sweep, k, n, frequency_hz))``, ``("sweep-done", name)`` and
-    ``("saved", points_in_file)``.
+    ``("saved", points_in_file)``. With ``jobs > 1``, "sweep-start" means handed to the
+    pool (a worker takes it when free).
     """
     out = Path(output)
     folder = journal_dir(out)

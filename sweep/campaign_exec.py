@@ -44,6 +44,30 @@ def _worker_init(parent_pid: int, stop, drop_fds=()) -> None:
     threading.Thread(target=watch, daemon=True, name="sinelab-parent-watch").start()
 
 
+def _warm(todo) -> None:
+    """Before forking: import and load what a worker's first sweep would (h5py, numba,
+    the compiled loop kernels, scipy.special for the steady-state test), about 0.4 s, so
+    that the N workers do not each pay it. A throwaway instrument per distinct
+    instrument table plays one short block of zeros."""
+    import h5py  # noqa: F401  (the fragments and journals)
+    import numpy as np
+    from scipy.special import gammaincinv  # noqa: F401  (sweep.demod's chi-square bound)
+
+    from sinelab.instruments import open_instrument
+
+    from . import measure, scheduler  # noqa: F401
+    from .campaign_output import write_fragment  # noqa: F401
+
+    seen = set()
+    for v in todo:
+        key = repr(sorted(v.config.instrument.items()))
+        if key in seen or not str(v.config.instrument.get("kind", "")).startswith("sim:"):
+            continue
+        seen.add(key)
+        with open_instrument(v.config.instrument) as inst:
+            inst.run({inst.outputs[0].name: np.zeros(16)})
+
+
 def _check_stop(*_) -> None:
     if _STOP is not None and _STOP.is_set():
         raise KeyboardInterrupt
@@ -85,6 +109,8 @@ def _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats, campaign_
     participate = _BLAS_SINGLE and not fork
     ctx = mp.get_context("fork" if fork else "spawn")
     drop = tuple(HELD_LOCK_FDS) if fork else ()
+    if fork:
+        _warm(todo)
     stop = ctx.Event()
     workers = min(jobs - 1, len(todo) - 1) if participate else min(jobs, len(todo))
     saved_env = {k: os.environ.get(k) for k in BLAS_THREADS_ENV}
@@ -95,7 +121,9 @@ def _run_pool(todo, folder, jobs, progress, checkpoint, due_in, stats, campaign_
             if workers > 0 else None)
 
     def refill() -> None:
-        while queue and len(inflight) < workers:
+        # one variant queued behind each running one: a worker that finishes while this
+        # process is busy rebuilding the output starts the next sweep at once
+        while queue and len(inflight) < 2 * workers:
             v = queue.popleft()
             inflight[pool.submit(_pool_measure, v.table, str(folder), campaign_name)] = v
             if progress:
