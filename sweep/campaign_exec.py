@@ -11,8 +11,14 @@ from typing import Any, Mapping
 from sinelab.data.errors import ConfigError
 
 from .campaign import _BLAS_SINGLE, BLAS_THREADS_ENV, CHECKPOINT_S, Variant
-from .campaign_journal import (JournalSink, _append_to, _end_full_sweeps, collect_variant,
-                               measure_variant, sweep_state)
+from .campaign_journal import (
+    JournalSink,
+    _append_to,
+    _end_full_sweeps,
+    collect_variant,
+    measure_variant,
+    sweep_state,
+)
 
 _STOP = None   # in a pool worker: the parent's stop event
 
@@ -52,7 +58,6 @@ def _warm(todo) -> None:
     import h5py  # noqa: F401  (the fragments and journals)
     import numpy as np
     from scipy.special import gammaincinv  # noqa: F401  (sweep.demod's chi-square bound)
-
     from sinelab.instruments import open_instrument
 
     from . import measure, scheduler  # noqa: F401

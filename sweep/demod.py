@@ -20,9 +20,8 @@ uncertainty ``sigma sqrt(Ginv_aa + Ginv_bb)`` (≈ ``2 sigma / sqrt(N)``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 

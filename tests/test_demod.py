@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from sinelab.sweep.demod import Demodulator as _Demodulator
 from sinelab.sweep.demod import combine
 
@@ -286,7 +285,6 @@ def test_single_block_has_no_scatter_and_no_excess():
 def test_chi2_quantile_equals_scipy(p):
     """The numpy/math chi-square quantile against scipy.stats.chi2.ppf, rel 1e-12."""
     from scipy.stats import chi2
-
     from sinelab.sweep.demod import chi2_quantile
 
     for dof in (1, 2, 3, 4, 5, 7, 10, 17, 40, 100, 399, 1000, 5000):

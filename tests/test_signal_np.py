@@ -7,7 +7,6 @@ same LAPACK calls, so the results agree to rounding)."""
 import numpy as np
 import pytest
 import scipy.signal as ss
-
 from sinelab.instruments import signal_np as sn
 
 RNG = np.random.default_rng(20261215)
@@ -30,7 +29,7 @@ def _stable_tf(order: int, zeros: int, rng) -> tuple[np.ndarray, np.ndarray]:
             np.real(np.poly(roots(order))))
 
 
-CASES = [(o, z) for o in range(1, 7) for z in range(0, o + 1)]
+CASES = [(o, z) for o in range(1, 7) for z in range(o + 1)]
 
 
 @pytest.mark.parametrize("order,zeros", CASES)
