@@ -39,6 +39,8 @@ from .stability import CircleCriterion, Margins, circle_criterion, dataset_margi
 
 #: suffix of the prediction paired with a measured sweep
 PREDICTION_SUFFIX = "-pred"
+#: suffix of a fitted model's curve paired with a measured sweep (identify.fit_curves)
+FIT_SUFFIX = "-fit"
 #: default verdict tolerances: worst magnitude (dB) and phase (deg) difference
 TOLERANCE_DB = 1.0
 TOLERANCE_DEG = 10.0
@@ -74,6 +76,11 @@ class Curve:
         The instrument's nonlinearity (closed-form ``describing_function(a)``), if any.
     source : str
         The file it was read from.
+    fitted : FRFDataset or None
+        A fitted model's responses at the measured points (``NAME-fit``, written by
+        ``sweep fit --curves``), a further predicted curve.
+    fit_comparison : Comparison or None
+        ``measured`` against ``fitted``.
     """
 
     label: str
@@ -85,24 +92,30 @@ class Curve:
     measured_df: MeasuredDF | None = None
     nonlinearity: Any = None
     source: str = ""
+    fitted: Any = None
+    fit_comparison: Comparison | None = None
 
     def verdict(self, tolerance_db: float, tolerance_deg: float) -> dict[str, str]:
         """``{response: "agrees" | "differs: ..." | "no prediction" | "no points"}``."""
         if self.comparison is None:
             return {r: "no prediction" for r in self.measured.responses}
-        out = {}
-        for name, rc in self.comparison.responses.items():
-            s = rc.summary
-            if s.n_used == 0:
-                out[name] = "no points"
-            elif s.max_abs_mag_db <= tolerance_db and s.max_abs_phase_deg <= tolerance_deg:
-                out[name] = "agrees"
-            else:
-                worst = max(rc.bands, key=lambda b: (np.nan_to_num(b.max_abs_mag_db) / tolerance_db)
-                            + (np.nan_to_num(b.max_abs_phase_deg) / tolerance_deg))
-                out[name] = (f"differs: {s.max_abs_mag_db:.3g} dB, {s.max_abs_phase_deg:.3g} deg "
-                             f"worst, in {worst.f_lo_hz:g}-{worst.f_hi_hz:g} Hz")
-        return out
+        return _verdicts(self.comparison, tolerance_db, tolerance_deg)
+
+
+def _verdicts(comparison: Comparison, tolerance_db: float, tolerance_deg: float) -> dict[str, str]:
+    out = {}
+    for name, rc in comparison.responses.items():
+        s = rc.summary
+        if s.n_used == 0:
+            out[name] = "no points"
+        elif s.max_abs_mag_db <= tolerance_db and s.max_abs_phase_deg <= tolerance_deg:
+            out[name] = "agrees"
+        else:
+            worst = max(rc.bands, key=lambda b: (np.nan_to_num(b.max_abs_mag_db) / tolerance_db)
+                        + (np.nan_to_num(b.max_abs_phase_deg) / tolerance_deg))
+            out[name] = (f"differs: {s.max_abs_mag_db:.3g} dB, {s.max_abs_phase_deg:.3g} deg "
+                         f"worst, in {worst.f_lo_hz:g}-{worst.f_hi_hz:g} Hz")
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -172,16 +185,17 @@ class Report:
         flagged points and points where the describing function is not valid."""
         rows = []
         for c in self.curves:
-            if c.comparison is None:
-                continue
-            verdict = c.verdict(self.tolerance_db, self.tolerance_deg)
-            for name, rc in c.comparison.responses.items():
-                for band, s in (("all", rc.summary), *((f"{b.f_lo_hz:g}-{b.f_hi_hz:g}", b)
-                                                      for b in rc.bands)):
-                    rows.append((c.label, name, band, s.n_points, s.n_used, s.max_abs_mag_db,
-                                 s.median_abs_mag_db, s.max_abs_phase_deg, s.median_abs_phase_deg,
-                                 s.n_flagged, s.n_invalid_df,
-                                 verdict[name] if band == "all" else ""))
+            for label, comp in ((c.label, c.comparison), (f"{c.label} (fit)", c.fit_comparison)):
+                if comp is None:
+                    continue
+                verdict = _verdicts(comp, self.tolerance_db, self.tolerance_deg)
+                for name, rc in comp.responses.items():
+                    for band, s in (("all", rc.summary), *((f"{b.f_lo_hz:g}-{b.f_hi_hz:g}", b)
+                                                          for b in rc.bands)):
+                        rows.append((label, name, band, s.n_points, s.n_used, s.max_abs_mag_db,
+                                     s.median_abs_mag_db, s.max_abs_phase_deg,
+                                     s.median_abs_phase_deg, s.n_flagged, s.n_invalid_df,
+                                     verdict[name] if band == "all" else ""))
         return Table("summary", "Measured minus predicted, per curve and band",
                      ("curve", "response", "band [Hz]", "points", "used", "worst |dB|",
                       "median |dB|", "worst |deg|", "median |deg|", "flagged", "DF invalid",
@@ -217,7 +231,7 @@ class Report:
     def provenance_table(self) -> Table:
         rows = []
         for c in self.curves:
-            for ds in (c.measured, c.predicted):
+            for ds in (c.measured, c.predicted, c.fitted):
                 if ds is None:
                     continue
                 m = ds.metadata
@@ -272,16 +286,19 @@ def _label(ds) -> str:
     return f"{v}-{direction}" if ds.name.endswith(("-up", "-down")) and direction else str(v)
 
 
-def _curve(ds, predicted, source: str, *, thd_max: float, bands_hz) -> Curve:
-    comparison = None
+def _curve(ds, predicted, source: str, *, thd_max: float, bands_hz, fitted=None) -> Curve:
+    comparison = fit_comparison = None
     if predicted is not None:
         comparison = compare(ds, predicted, bands_hz=bands_hz, thd_max=thd_max)
+    if fitted is not None:
+        fit_comparison = compare(ds, fitted, bands_hz=bands_hz, thd_max=thd_max)
     mdf = None
     if "phi_in" in ds.channels and "phi_out" in ds.channels:
         mdf = measured_df(ds, thd_max=thd_max)
     return Curve(label=_label(ds), measured=ds, predicted=predicted, comparison=comparison,
                  margins_measured=_margins(ds), margins_predicted=_margins(predicted),
-                 measured_df=mdf, nonlinearity=_nonlinearity(ds), source=source)
+                 measured_df=mdf, nonlinearity=_nonlinearity(ds), source=source,
+                 fitted=fitted, fit_comparison=fit_comparison)
 
 
 def _linear_limits(curves: Sequence[Curve]) -> LinearLimits | None:
@@ -385,7 +402,8 @@ def build_report(paths: str | Path | Sequence[str | Path], *, title: str | None 
         if ds.metadata.get("kind") == "prediction":
             continue
         pred = sweeps.get(name + PREDICTION_SUFFIX, (None, ""))[0]
-        curves.append(_curve(ds, pred, src, thd_max=thd_max, bands_hz=bands_hz))
+        fit = sweeps.get(name + FIT_SUFFIX, (None, ""))[0]
+        curves.append(_curve(ds, pred, src, thd_max=thd_max, bands_hz=bands_hz, fitted=fit))
     if not curves and not dropouts and not sims:
         raise StoreError(f"{', '.join(map(str, paths))}: no measured sweeps, dropout studies "
                          "or simulations to report")

@@ -39,8 +39,8 @@ def main() -> None:
     runs the whole chain on the built-in simulated system; `sweep simulate` runs a
     time-domain scenario (sine, shock, black dot) on a simulator; `sweep campaign` many
     sweeps; `sweep report` compares measured with predicted; `sweep reproduce
-    heertjes2006` reproduces the reference paper; `sweep devices` lists sound cards and
-    DAQ devices.
+    heertjes2006` reproduces the reference paper; `sweep fit` fits models to measured
+    FRFs; `sweep devices` lists sound cards and DAQ devices.
     """
 
 
@@ -696,6 +696,11 @@ def devices():
     instrument.device key of kind = "soundcard" and kind = "daq" configs."""
     for line in _audio_device_lines() + _daq_device_lines():
         click.echo(line)
+
+
+from .cli_fit import fit  # noqa: E402  (a second command module; click only at import)
+
+main.add_command(fit)
 
 
 if __name__ == "__main__":  # pragma: no cover
