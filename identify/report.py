@@ -39,8 +39,20 @@ from .stability import CircleCriterion, Margins, circle_criterion, dataset_margi
 
 #: suffix of the prediction paired with a measured sweep
 PREDICTION_SUFFIX = "-pred"
-#: suffix of a fitted model's curve paired with a measured sweep (identify.fit_curves)
+#: further predictions paired with a measured sweep NAME, by suffix: a fitted model's curve
+#: (``sweep fit --curves``) and the harmonic-balance prediction (``sweep predict --method hb
+#: --suffix -hb``); their kinds name them in figures ("fitted|LABEL|R", "hb|LABEL|R") and tables
+OTHER_SUFFIXES = {"-fit": "fitted", "-hb": "hb"}
 FIT_SUFFIX = "-fit"
+
+
+@dataclass(frozen=True, eq=False)
+class OtherPrediction:
+    """A further predicted curve of a measured sweep and its comparison with it."""
+
+    kind: str            # "fitted" or "hb" (see OTHER_SUFFIXES)
+    dataset: Any
+    comparison: Comparison
 #: default verdict tolerances: worst magnitude (dB) and phase (deg) difference
 TOLERANCE_DB = 1.0
 TOLERANCE_DEG = 10.0
@@ -76,11 +88,10 @@ class Curve:
         The instrument's nonlinearity (closed-form ``describing_function(a)``), if any.
     source : str
         The file it was read from.
-    fitted : FRFDataset or None
-        A fitted model's responses at the measured points (``NAME-fit``, written by
-        ``sweep fit --curves``), a further predicted curve.
-    fit_comparison : Comparison or None
-        ``measured`` against ``fitted``.
+    others : tuple of OtherPrediction
+        Further predicted curves: a fitted model's responses at the measured points
+        (``NAME-fit``, from ``sweep fit --curves``) and the harmonic-balance prediction
+        (``NAME-hb``), each with its comparison against ``measured``.
     """
 
     label: str
@@ -92,8 +103,10 @@ class Curve:
     measured_df: MeasuredDF | None = None
     nonlinearity: Any = None
     source: str = ""
-    fitted: Any = None
-    fit_comparison: Comparison | None = None
+    others: tuple[OtherPrediction, ...] = ()
+
+    def other(self, kind: str) -> OtherPrediction | None:
+        return next((o for o in self.others if o.kind == kind), None)
 
     def verdict(self, tolerance_db: float, tolerance_deg: float) -> dict[str, str]:
         """``{response: "agrees" | "differs: ..." | "no prediction" | "no points"}``."""
@@ -185,7 +198,8 @@ class Report:
         flagged points and points where the describing function is not valid."""
         rows = []
         for c in self.curves:
-            for label, comp in ((c.label, c.comparison), (f"{c.label} (fit)", c.fit_comparison)):
+            for label, comp in ((c.label, c.comparison),
+                                *((f"{c.label} ({o.kind})", o.comparison) for o in c.others)):
                 if comp is None:
                     continue
                 verdict = _verdicts(comp, self.tolerance_db, self.tolerance_deg)
@@ -231,7 +245,7 @@ class Report:
     def provenance_table(self) -> Table:
         rows = []
         for c in self.curves:
-            for ds in (c.measured, c.predicted, c.fitted):
+            for ds in (c.measured, c.predicted, *(o.dataset for o in c.others)):
                 if ds is None:
                     continue
                 m = ds.metadata
@@ -286,19 +300,19 @@ def _label(ds) -> str:
     return f"{v}-{direction}" if ds.name.endswith(("-up", "-down")) and direction else str(v)
 
 
-def _curve(ds, predicted, source: str, *, thd_max: float, bands_hz, fitted=None) -> Curve:
-    comparison = fit_comparison = None
+def _curve(ds, predicted, source: str, *, thd_max: float, bands_hz, others=()) -> Curve:
+    comparison = None
     if predicted is not None:
         comparison = compare(ds, predicted, bands_hz=bands_hz, thd_max=thd_max)
-    if fitted is not None:
-        fit_comparison = compare(ds, fitted, bands_hz=bands_hz, thd_max=thd_max)
+    others = tuple(OtherPrediction(kind, o, compare(ds, o, bands_hz=bands_hz, thd_max=thd_max))
+                   for kind, o in others)
     mdf = None
     if "phi_in" in ds.channels and "phi_out" in ds.channels:
         mdf = measured_df(ds, thd_max=thd_max)
     return Curve(label=_label(ds), measured=ds, predicted=predicted, comparison=comparison,
                  margins_measured=_margins(ds), margins_predicted=_margins(predicted),
                  measured_df=mdf, nonlinearity=_nonlinearity(ds), source=source,
-                 fitted=fitted, fit_comparison=fit_comparison)
+                 others=others)
 
 
 def _linear_limits(curves: Sequence[Curve]) -> LinearLimits | None:
@@ -402,8 +416,9 @@ def build_report(paths: str | Path | Sequence[str | Path], *, title: str | None 
         if ds.metadata.get("kind") == "prediction":
             continue
         pred = sweeps.get(name + PREDICTION_SUFFIX, (None, ""))[0]
-        fit = sweeps.get(name + FIT_SUFFIX, (None, ""))[0]
-        curves.append(_curve(ds, pred, src, thd_max=thd_max, bands_hz=bands_hz, fitted=fit))
+        others = [(kind, sweeps[name + sfx][0]) for sfx, kind in OTHER_SUFFIXES.items()
+                  if name + sfx in sweeps]
+        curves.append(_curve(ds, pred, src, thd_max=thd_max, bands_hz=bands_hz, others=others))
     if not curves and not dropouts and not sims:
         raise StoreError(f"{', '.join(map(str, paths))}: no measured sweeps, dropout studies "
                          "or simulations to report")

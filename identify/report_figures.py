@@ -40,19 +40,24 @@ def _new(rows: int, figsize, sharex=True):
     return list(axes[:, 0])
 
 
+#: line styles of the further predictions (report.OTHER_SUFFIXES)
+_OTHER_STYLE = {"fitted": "-.", "hb": ":"}
+
+
 def bode_comparison(curves: Sequence, response: str, axes=None):
     """Bode magnitude and phase of one response: measured (solid, with a ``BAND_K``-sigma
-    band) against predicted (dashed) and a fitted model (dash-dot, when the curve has
-    one), a colour per curve; unsettled or flagged measured points marked ``x``.
+    band) against predicted (dashed), a fitted model (dash-dot) and the harmonic-balance
+    prediction (dotted) when the curve has them, a colour per curve; unsettled or flagged
+    measured points marked ``x``.
 
     Returns
     -------
     axes : (Axes, Axes)
     drawn : dict
-        ``{"measured": n, "predicted": m, "fitted": k}`` curves drawn.
+        ``{"measured": n, "predicted": m, "fitted": k, "hb": l}`` curves drawn.
     """
     ax_mag, ax_ph = axes if axes is not None else _new(2, (8.5, 6.5))
-    drawn = {"measured": 0, "predicted": 0, "fitted": 0}
+    drawn = {"measured": 0, "predicted": 0, "fitted": 0, "hb": 0}
     unit = ""
     users = [c for c in curves if response in c.measured.responses]
     for c, colour in zip(users, _colours(len(users))):
@@ -82,15 +87,18 @@ def bode_comparison(curves: Sequence, response: str, axes=None):
             ax_ph.semilogx(c.predicted.frequency_hz, php, "--", color=colour, lw=1.1,
                            gid=f"predicted|{c.label}|{response}-phase")
             drawn["predicted"] += 1
-        if c.fitted is not None and response in c.fitted.responses:
-            q = c.fitted.response(response)
-            ax_mag.semilogx(c.fitted.frequency_hz, q.mag_db, "-.", color=colour, lw=1.1,
-                            gid=f"fitted|{c.label}|{response}")
+        for o in c.others:
+            if response not in o.dataset.responses:
+                continue
+            q = o.dataset.response(response)
+            style = _OTHER_STYLE.get(o.kind, ":")
+            ax_mag.semilogx(o.dataset.frequency_hz, q.mag_db, style, color=colour, lw=1.1,
+                            gid=f"{o.kind}|{c.label}|{response}")
             phq = unwrapped_phase_deg(q.value)
             phq += 360.0 * np.round((ph[0] - phq[0]) / 360.0) if len(phq) and len(ph) else 0.0
-            ax_ph.semilogx(c.fitted.frequency_hz, phq, "-.", color=colour, lw=1.1,
-                           gid=f"fitted|{c.label}|{response}-phase")
-            drawn["fitted"] += 1
+            ax_ph.semilogx(o.dataset.frequency_hz, phq, style, color=colour, lw=1.1,
+                           gid=f"{o.kind}|{c.label}|{response}-phase")
+            drawn[o.kind] = drawn.get(o.kind, 0) + 1
     ref = f" re 1 {unit}" if unit not in ("", "1") else ""
     ax_mag.set_ylabel(f"|{response}| [dB{ref}]")
     ax_ph.set_ylabel(f"arg {response} [deg]")

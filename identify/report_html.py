@@ -127,7 +127,8 @@ def render_html(report: Report, figures: Sequence[ReportFigure]) -> str:
     for f in figures:
         by_section[f.section].append(
             f'<figure id="fig-{html.escape(f.id)}" data-measured="{f.drawn["measured"]}" '
-            f'data-predicted="{f.drawn["predicted"]}" data-fitted="{f.drawn.get("fitted", 0)}">'
+            f'data-predicted="{f.drawn["predicted"]}" data-fitted="{f.drawn.get("fitted", 0)}" '
+            f'data-hb="{f.drawn.get("hb", 0)}">'
             f'{_svg(f)}<figcaption>'
             f'{html.escape(f.title)}</figcaption></figure>{_text(report, f.id)}')
     by_section["overview"].append(table_html(_overview(report)))

@@ -136,7 +136,7 @@ def test_fit_curves_are_the_fitted_plant_and_appear_in_the_report(drive, tmp_pat
     for r in ("C", "OL", "PS", "S"):
         assert f'id="fitted|drive-3mN|{r}"' in text, r
     assert text.count('data-fitted="1"') == 4   # one fitted curve in each Bode figure
-    assert "drive-3mN (fit)" in text   # its rows in the summary table
+    assert "drive-3mN (fitted)" in text   # its rows in the summary table
 
 
 RESONANCE = """

@@ -319,7 +319,7 @@ def test_plot_functions_draw_into_given_axes(inputs):
     rep = build_report(inputs / "camp.h5")
     fig, (a, b) = plt.subplots(2, 1)
     axes, drawn = bode_comparison(rep.curves, "PS", axes=(a, b))
-    assert axes == (a, b) and drawn == {"measured": 4, "predicted": 4, "fitted": 0}
+    assert axes == (a, b) and drawn == {"measured": 4, "predicted": 4, "fitted": 0, "hb": 0}
     assert len([ln for ln in a.get_lines() if ln.get_gid()]) == 8
     fig2, c = plt.subplots()
     assert nyquist_circle(rep.limits, ax=c)[0] is c
