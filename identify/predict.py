@@ -125,8 +125,13 @@ def _linear(loop, program, f, exc, model):
 
 
 def run_predictions(cfg, output, *, model: str = "discrete", append: bool = False,
-                    overwrite: bool = False, suffix: str = "") -> list[str]:
-    """Predict every sweep of ``cfg`` into ``output``; returns the sweep names written."""
+                    overwrite: bool = False, suffix: str = "", method: str = "df",
+                    harmonics: int | None = None) -> list[str]:
+    """Predict every sweep of ``cfg`` into ``output``; returns the sweep names written.
+
+    ``method = "df"``: the describing function; ``"hb"``: harmonic balance with
+    ``harmonics`` harmonics (:class:`~.harmonic_balance.HBPredictor`), which also fills
+    every channel's higher harmonics."""
     from pathlib import Path
 
     from sinelab.data.errors import StoreError
@@ -137,6 +142,18 @@ def run_predictions(cfg, output, *, model: str = "discrete", append: bool = Fals
 
     if model not in ("discrete", "continuous"):
         raise ConfigError(f"--model = {model!r}: must be 'discrete' or 'continuous'")
+    if method == "df":
+        if harmonics is not None:
+            raise ConfigError(f"--harmonics {harmonics!r}: only with --method hb")
+        predictor = PlanPredictor(model)
+    elif method == "hb":
+        from .harmonic_balance import HBPredictor
+
+        if harmonics is None:
+            raise ConfigError("--method hb needs --harmonics H (an integer >= 1)")
+        predictor = HBPredictor(harmonics=harmonics, model=model)
+    else:
+        raise ConfigError(f"--method {method!r}: must be 'df' or 'hb'")
     output = Path(output)
     plans = cfg.plans()
     with open_instrument(cfg.instrument) as inst:
@@ -145,9 +162,9 @@ def run_predictions(cfg, output, *, model: str = "discrete", append: bool = Fals
         layout = layout_for(inst, cfg)
         from dataclasses import replace
 
-        layout = replace(layout, flags=(), extra=PREDICTION_EXTRA)
+        layout = replace(layout, flags=(), extra=tuple(predictor.extra))
         names = [p.name + suffix for p in plans]
-        results = [predict_plan(inst, p, cfg.responses, model=model)[0] for p in plans]
+        results = [predictor(inst, p, cfg.responses) for p in plans]
         if output.exists() and not (append or overwrite):
             raise StoreError(f"{output}: exists; use --append to add sweeps or --force to replace it")
         if append and output.exists():
@@ -158,7 +175,7 @@ def run_predictions(cfg, output, *, model: str = "discrete", append: bool = Fals
                 output.unlink()
             mode = "w"
         attrs: dict[str, Any] = {
-            "kind": "prediction", "model": model, "method": "describing function",
+            **predictor.attrs, "kind": "prediction", "model": model,
             "config_toml": cfg.source, "config_json": cfg.to_json(),
             "instrument_json": json.dumps(inst.describe(), default=str),
             "description": cfg.description,

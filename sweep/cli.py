@@ -308,11 +308,16 @@ def _simulation_line(d: dict) -> str:
 @click.option("--model", type=click.Choice(["discrete", "continuous"]), default="discrete",
               show_default=True,
               help="discrete: the simulator's exact blocks; continuous: the transfer functions.")
-@click.option("--suffix", default="", help="Appended to every sweep name (e.g. -pred).")
+@click.option("--method", type=click.Choice(["df", "hb"]), default="df", show_default=True,
+              help="df: the describing function; hb: harmonic balance (with --harmonics).")
+@click.option("--harmonics", type=int, default=None,
+              help="Harmonics of the harmonic balance (--method hb), e.g. 15.")
+@click.option("--suffix", default="", help="Appended to every sweep name (e.g. -pred, -hb).")
 @click.option("--append", is_flag=True, help="Add the predictions to an existing sinelab file.")
 @click.option("--force", is_flag=True, help="Replace an existing output file.")
-def predict(config, output, model, suffix, append, force):
-    """Describing-function predictions of CONFIG's sweeps, in the measurement layout."""
+def predict(config, output, model, method, harmonics, suffix, append, force):
+    """Predictions of CONFIG's sweeps (describing function, or harmonic balance with
+    --method hb), in the measurement layout."""
     import numpy as np
 
     from sinelab.identify.predict import run_predictions
@@ -323,14 +328,15 @@ def predict(config, output, model, suffix, append, force):
         raise click.UsageError("--append and --force exclude each other")
     cfg = load_config(config)
     names = run_predictions(cfg, output, model=model, append=append, overwrite=force,
-                            suffix=suffix)
+                            suffix=suffix, method=method, harmonics=harmonics)
     from sinelab.data.store import Store
 
     with Store(output, "r") as st:
         for n in names:
             ds = st.read(n)
-            multi = int(np.count_nonzero(ds.diagnostics["solutions"] > 1))
-            click.echo(f"predicted {n} ({model} model): {len(ds)} points"
+            multi = int(np.count_nonzero(ds.diagnostics.get("solutions", np.ones(1)) > 1))
+            how = f"{model} model" + (f", harmonic balance H = {harmonics}" if method == "hb" else "")
+            click.echo(f"predicted {n} ({how}): {len(ds)} points"
                        + (f", {multi} with several solutions (jumps)" if multi else ""))
     click.echo(f"wrote {output}")
 
