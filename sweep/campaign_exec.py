@@ -52,12 +52,10 @@ def _worker_init(parent_pid: int, stop, drop_fds=()) -> None:
 
 def _warm(todo) -> None:
     """Before forking: import and load what a worker's first sweep would (h5py, numba,
-    the compiled loop kernels, scipy.special for the steady-state test), about 0.4 s, so
-    that the N workers do not each pay it. A throwaway instrument per distinct
-    instrument table plays one short block of zeros."""
+    the compiled loop kernels), about 0.4 s, so that the N workers do not each pay it. A
+    throwaway instrument per distinct instrument table plays one short block of zeros."""
     import h5py  # noqa: F401  (the fragments and journals)
     import numpy as np
-    from scipy.special import gammaincinv  # noqa: F401  (sweep.demod's chi-square bound)
     from sinelab.instruments import open_instrument
 
     from . import measure, scheduler  # noqa: F401
