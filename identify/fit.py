@@ -68,7 +68,6 @@ from types import SimpleNamespace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-
 from sinelab.data.errors import ConfigError
 from sinelab.data.frf import FRFDataset, ResponseSpec
 
@@ -114,7 +113,7 @@ def load_datasets(path, names: Sequence[str] | None = None) -> list[FRFDataset]:
 # -- parameter sets ----------------------------------------------------------------------
 
 
-def _sweep_parameters(ds: FRFDataset) -> tuple[dict, str]:
+def sweep_parameters(ds: FRFDataset) -> tuple[dict, str]:
     """The sweep's own drive parameters ``{name: {"value", "unit", "provenance"}}``."""
     desc = ds.metadata.get("instrument")
     if not isinstance(desc, Mapping) and isinstance(ds.metadata.get("instrument_json"), str):
@@ -163,7 +162,7 @@ def _parameter_set(ds: FRFDataset, override: Mapping[str, Any]) -> tuple[dict, d
     from sinelab.instruments.cddrive import load_parameters
 
     table = {k: dict(e) for k, e in load_parameters().items()}
-    own, source = _sweep_parameters(ds)
+    own, source = sweep_parameters(ds)
     for k, e in own.items():
         table[k] = {"value": e.get("value"), "unit": str(e.get("unit", "")),
                     "provenance": str(e.get("provenance", ""))}

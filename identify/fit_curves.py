@@ -20,7 +20,6 @@ from types import SimpleNamespace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-
 from sinelab.data.errors import ConfigError
 from sinelab.data.frf import FRFDataset, FRFPoint, ResponseSpec
 
@@ -47,12 +46,10 @@ def model_instrument(ds: FRFDataset, fit) -> dict[str, Any]:
     """The simulated drive of a fit for sweep ``ds``: the sweep's own parameters (its
     excitation-independent settings such as alpha and delta) with the fitted ones
     replaced; a sweep without stored drive parameters (hardware) gets all of the fit's."""
-    desc = ds.metadata.get("instrument") or {}
-    own = desc.get("parameters") if isinstance(desc, Mapping) else None
-    if isinstance(own, Mapping) and desc.get("kind") == "sim:cd-drive":
-        values = {k: (v.get("value") if isinstance(v, Mapping) else v) for k, v in own.items()}
-    else:
-        values = dict(fit.fixed)
+    from .fit import sweep_parameters
+
+    own, _ = sweep_parameters(ds)
+    values = {k: v["value"] for k, v in own.items()} if own else dict(fit.fixed)
     values.update({k: e.value for k, e in fit.estimates.items()})
     table: dict[str, Any] = {"kind": "sim:cd-drive"}
     for k, v in values.items():

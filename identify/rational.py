@@ -622,7 +622,7 @@ class OrderSuggestion:
         return "\n".join(lines)
 
 
-def _relative_degree_guess(f, h) -> int:
+def relative_degree_guess(f, h) -> int:
     """Magnitude slope over the top octave in units of -20 dB/decade."""
     f, h = _top_octave(f, np.abs(h))
     if f.size < 2 or np.any(h == 0) or f[0] == f[-1]:
@@ -653,7 +653,7 @@ def suggest_order(frequency_hz, response, *, uncertainty=None, max_order: int = 
     lo = _integer("min_order", min_order, 0, hi, f" (max_order = {hi})")
     factor = _number("improvement", improvement, gt=1)
     if relative_degree is None:
-        rdeg = _relative_degree_guess(f, h) if domain == "s" else 1
+        rdeg = relative_degree_guess(f, h) if domain == "s" else 1
     else:
         rdeg = _integer("relative_degree", relative_degree,
                         -MAX_EXCESS_S if domain == "s" else 0)

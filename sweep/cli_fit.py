@@ -40,18 +40,9 @@ def _order(text: str) -> tuple[int, int]:
 
 def _datasets(path, sweeps):
     from sinelab.data.errors import ConfigError
-    from sinelab.data.store import Store
+    from sinelab.identify.fit import load_datasets
 
-    with Store(path, "r") as s:
-        every = s.read_all()
-    measured = [d for d in every if d.metadata.get("kind") != "prediction"]
-    if sweeps:
-        names = {d.name for d in measured}
-        missing = [n for n in sweeps if n not in names]
-        if missing:
-            raise ConfigError(f"--sweep {missing[0]!r}: not a measured sweep of {path}; "
-                              f"sweeps: {', '.join(sorted(names)) or 'none'}")
-        measured = [d for d in measured if d.name in sweeps]
+    measured = load_datasets(path, list(sweeps) if sweeps else None)
     if not measured:
         raise ConfigError(f"{path}: holds no measured sweeps to fit")
     return measured
@@ -222,7 +213,6 @@ def _merge(plant, nl):
 
 def _fit_rational(data, responses, order, suggest, domain, delay, stable, band):
     import numpy as np
-
     from sinelab.data.errors import ConfigError
     from sinelab.identify.rational import fit_rational, suggest_order
 
@@ -264,9 +254,9 @@ def _fit_rational(data, responses, order, suggest, domain, delay, stable, band):
     else:
         num, den = _order(order)
         if num < 0:
-            from sinelab.identify.rational import _relative_degree_guess
+            from sinelab.identify.rational import relative_degree_guess
 
-            num = max(den - max(_relative_degree_guess(f[keep], np.asarray(r.value)[keep]), 0), 0)
+            num = max(den - max(relative_degree_guess(f[keep], np.asarray(r.value)[keep]), 0), 0)
         result = fit_rational(f[keep], np.asarray(r.value)[keep], num_order=num, den_order=den,
                               **kw)
     click.echo(f"rational fit of {name} ({ds.name}), orders {result.num_order}/"

@@ -193,7 +193,7 @@ def test_fit_rational_writes_a_sim_lti_table(tmp_path):
     (["--model", "rational"], "--response"),
     (["--model", "rational", "--response", "PS", "--sweep", "drive-3mN", "--order", "x"],
      "--order 'x'"),
-    (["--sweep", "nope"], "--sweep 'nope'"),
+    (["--sweep", "nope"], "sweep 'nope' is not a measured sweep"),
 ])
 def test_bad_input_is_one_line_exit_2_and_no_file(drive, tmp_path, args, needle):
     out = tmp_path / "bad.toml"
