@@ -19,6 +19,17 @@ if TYPE_CHECKING:
     from .campaign import Variant
 
 
+#: a campaign journal fsync-s its appends at most this often (and when closed); a kill
+#: loses nothing appended, a power cut at most the last half second of simulated points
+#: (see :mod:`sinelab.data.journal`; fsync-ing each 3 ms point cost a fifth of a sweep in
+#: two workers)
+SYNC_INTERVAL_S = 0.5
+
+
+def _journal(path) -> Journal:
+    return Journal(path, sync_interval_s=SYNC_INTERVAL_S)
+
+
 def _variant(table, cfg):
     from .campaign import Variant
 
@@ -47,7 +58,7 @@ class JournalSink:
         self.journals: dict[str, Journal] = {}
 
     def begin(self, plan) -> None:
-        j = self.opened.pop(plan.name, None) or Journal(self.folder / f"{plan.name}.rec")
+        j = self.opened.pop(plan.name, None) or _journal(self.folder / f"{plan.name}.rec")
         if j.empty:   # new, or a kill tore its begin record (then nothing else is in it)
             j.append({"record": "begin", "sweep": plan.name, "variant": self.variant.name,
                       "key": self.variant.key, "direction": plan.direction,
@@ -143,7 +154,7 @@ def measure_variant(table: Mapping[str, Any], folder: str, progress=None,
         states = {}
         for plan in cfg.plans():
             # lock the journal first, then read it: nobody can append in between
-            journals[plan.name] = Journal(fold / f"{plan.name}.rec")
+            journals[plan.name] = _journal(fold / f"{plan.name}.rec")
             states[plan.name] = sweep_state(fold, plan.name)
         _end_full_sweeps(cfg.plans(), states, lambda name, r: journals[name].append(r))
         todo = _remaining(cfg.plans(), states)
