@@ -14,13 +14,15 @@ A campaign file (TOML)::
     # "instrument.alpha" = 0.0
 
 Crash safety (the design). Every point is appended to a per-sweep **journal**
-(:mod:`sinelab.data.journal`, fsync-ed records with checksums) before it counts as done;
-a kill at any moment leaves at most a torn last record, which is ignored. The HDF5 output
-is never written in place: it is rebuilt from the journals into a temporary file and
-renamed over the old one (atomic), every ``checkpoint_s`` seconds while sweeps run (a
-finished sweep reaches it within that time; finished sweeps are copied over from the old
-file, so a rebuild costs about the sweeps still running) and at the end, so the file always
-opens and holds every point up to its last rebuild; ``--resume`` rebuilds it with every
+(:mod:`sinelab.data.journal`, records with checksums, fsync-ed at least every
+``SYNC_INTERVAL_S`` and when a sweep ends) before it counts as done; a kill at any moment
+leaves at most a torn last record, which is ignored. The HDF5 output is never written in
+place: it is rebuilt from the journals into a temporary file and renamed over the old one
+(atomic), every ``checkpoint_s`` seconds while sweeps run (a finished sweep reaches it
+within that time; finished sweeps are copied over from the old file; sweeps still running
+are written afresh every ``PARTIAL_EVERY`` checkpoints' time and copied as they were in
+between) and at the end, so the file always opens and holds a prefix of every journal,
+all of it after the last rebuild; ``--resume`` rebuilds it with every
 journaled point and measures only what is missing (a partial sweep restarts at its first
 missing point, with a ramp-in and a fresh settling stage). The journals live beside the
 output in ``OUT.h5.journal/``.
@@ -85,8 +87,13 @@ def blas_single_threaded() -> bool:
 #: above at the latest); it decides whether this process measures beside its pool workers
 _BLAS_SINGLE = blas_single_threaded()
 
-#: most seconds between two rebuilds of the output while sweeps run
+#: most seconds between two rebuilds of the output while sweeps run (a finished sweep
+#: reaches the file within this time)
 CHECKPOINT_S = 1.0
+
+#: a sweep still being measured is written into the rebuilt output from its journal this
+#: many times less often (in between, the previous output's copy of it is kept)
+PARTIAL_EVERY = 5
 
 
 @dataclass(frozen=True, eq=False)
@@ -411,7 +418,8 @@ def _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s,
                 predictor) -> CampaignStats:
     stats = CampaignStats(sweeps=sum(len(v.sweep_names()) for v in campaign.variants))
     t0 = time.perf_counter()
-    last = [-float("inf"), 0.0]   # time of the last rebuild, its duration
+    # time of the last rebuild, its duration, time of the last refresh of running sweeps
+    last = [-float("inf"), 0.0, -float("inf")]
 
     def due_in() -> float:
         """Seconds until the next rebuild is due: every checkpoint_s, but no more than
@@ -421,10 +429,15 @@ def _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s,
     def checkpoint(force: bool = False) -> None:
         if force or due_in() <= 0:
             ts = time.perf_counter()
-            n = rebuild(campaign, out, predictor)
+            # running sweeps are refreshed every PARTIAL_EVERY checkpoints' time, and by
+            # the first and last rebuilds
+            partial = force or ts - last[2] >= PARTIAL_EVERY * max(checkpoint_s, 20.0 * last[1])
+            n = rebuild(campaign, out, predictor, refresh_partial=partial)
             stats.rebuilds += 1
             last[0] = time.perf_counter()
             last[1] = last[0] - ts
+            if partial:
+                last[2] = ts
             stats.rebuild_s += last[1]
             if progress:
                 progress("saved", n)

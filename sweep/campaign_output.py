@@ -29,8 +29,15 @@ def _predictions(v: Variant, predictor):
     return _PREDICTIONS[key]
 
 
-def rebuild(campaign: Campaign, output, predictor=None) -> int:
+def rebuild(campaign: Campaign, output, predictor=None, *, refresh_partial: bool = True) -> int:
     """Write ``output`` from the journals, whole, atomically; returns the points in it.
+
+    With ``refresh_partial`` false, a sweep still being measured is not written from its
+    journal again: it is copied from the previous output as it was there (a shorter prefix
+    of its journal; absent, if it was not there yet). Writing a sweep point by point costs
+    about 40 ms of HDF5 object creation, which, while workers measure on every core, is
+    taken from them; the campaign refreshes running sweeps less often than it saves
+    finished ones.
 
     With ``campaign.predict``, every complete variant's sweeps also get ``predictor``'s
     prediction stored beside them as ``SWEEP-pred`` (see
@@ -60,19 +67,22 @@ def rebuild(campaign: Campaign, output, predictor=None) -> int:
             if old is not None:
                 old.close()
 
-    def copied(f, old, name: str, key: str, n: int | None) -> bool:
-        """Copy sweep ``name`` from the previous output if it is there complete, of the same
-        variant key (and with ``n`` points when given)."""
+    def copied(f, old, name: str, key: str, n: int | None, status: str = "complete") -> int:
+        """Copy sweep ``name`` from the previous output if it is there with ``status``, of
+        the same variant key and with ``n`` points (complete, when given) or at most ``n``
+        (partial); returns the points copied, or -1 for not copied."""
         if old is None or name not in old.get("sweeps", {}):
-            return False
+            return -1
         og = old["sweeps"][name]
-        if (og.attrs.get("status") != "complete" or og.attrs.get("variant_key") != key
-                or (n is not None and int(og.attrs.get("points_written", -1)) != n)):
-            return False
+        k = int(og.attrs.get("points_written", -1))
+        if og.attrs.get("status") != status or og.attrs.get("variant_key") != key:
+            return -1
+        if n is not None and (k != n if status == "complete" else not 0 <= k <= n):
+            return -1
         sweeps = f.require_group("sweeps")
         f.copy(og, sweeps, name=name)
         sweeps[name].attrs["created_index"] = len(sweeps) - 1
-        return True
+        return k
 
     def _write_campaign(store, old):
         f = store.file
@@ -89,25 +99,29 @@ def rebuild(campaign: Campaign, output, predictor=None) -> int:
                 n = st["n"]
                 all_complete &= st["complete"]
                 status = "complete" if st["complete"] else ("partial" if begin else "pending")
-                rows.append({"variant": v.name, "sweep": s, "status": status,
-                             "points": n,
-                             "planned": begin["points_planned"] if begin else
-                             len(next(p for p in v.plans if p.name == s).points),
-                             "started_utc": begin["started_utc"] if begin else "",
-                             "finished_utc": st["finished_utc"],
-                             "params": json.dumps(dict(v.overrides), default=str)})
+                row = {"variant": v.name, "sweep": s, "status": status, "points": 0,
+                       "planned": begin["points_planned"] if begin else
+                       len(next(p for p in v.plans if p.name == s).points),
+                       "started_utc": begin["started_utc"] if begin else "",
+                       "finished_utc": st["finished_utc"],
+                       "params": json.dumps(dict(v.overrides), default=str)}
+                rows.append(row)
                 if begin is None or begin.get("layout") is None:
                     continue
-                total[0] += n
-                if st["complete"] and (copied(f, old, s, v.key, n)
+                if st["complete"] and (copied(f, old, s, v.key, n) >= 0
                                        or _copy_fragment(f, folder, s, v.key, n)):
-                    continue
-                points = st["points"] if st["points"] is not None else \
-                    sweep_state(folder, s)["points"][:n]
-                write_sweep(store, s, begin, points, st["complete"], campaign.name, v.key)
+                    pass
+                elif not st["complete"] and not refresh_partial:
+                    n = max(copied(f, old, s, v.key, n, status="partial"), 0)
+                else:
+                    points = st["points"] if st["points"] is not None else \
+                        sweep_state(folder, s)["points"][:n]
+                    write_sweep(store, s, begin, points, st["complete"], campaign.name, v.key)
+                row["points"] = n   # what the file holds
+                total[0] += n
             if campaign.predict and all_complete:
                 names = [f"{s}-pred" for s in v.sweep_names()]
-                if all(copied(f, old, name, v.key, None) for name in names):
+                if all(copied(f, old, name, v.key, None) >= 0 for name in names):
                     continue
                 for name in names:   # some copied, some not: write them all afresh
                     if name in f["sweeps"]:
