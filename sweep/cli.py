@@ -618,5 +618,21 @@ for _command in (fit, report, reproduce):
     main.add_command(_command)
 
 
+def entry() -> None:
+    """The ``sweep`` console script: :func:`main`, then a quick exit.
+
+    Everything is written and closed when a command returns. The interpreter's last
+    garbage collection would then walk the whole heap (numpy, numba, h5py, matplotlib):
+    0.2 s of every command, longer than a short simulated sweep. Freezing the heap skips
+    it; memory is the operating system's to reclaim. (Not in :func:`main`, which the tests
+    call in-process.)"""
+    try:
+        main()   # click's standalone mode: ends in SystemExit
+    finally:
+        import gc
+
+        gc.freeze()
+
+
 if __name__ == "__main__":  # pragma: no cover
-    main()
+    entry()

@@ -149,6 +149,33 @@ def test_real_process_reports_one_line_and_status_2(small_config, tmp_path):
     assert not out.exists()
 
 
+def test_console_script_keeps_the_exit_status_and_skips_the_last_collection(small_config,
+                                                                           tmp_path):
+    """The installed ``sweep`` is :func:`entry`: the command's own exit status and output,
+    then the heap frozen so that the interpreter's exit does not walk it (0.2 s)."""
+    from importlib.metadata import entry_points
+
+    (ep,) = [e for e in entry_points(group="console_scripts") if e.name == "sweep"]
+    assert ep.value == "sinelab.sweep.cli:entry"
+    out = tmp_path / "out.h5"
+    code = textwrap.dedent("""
+        import atexit, gc, sys
+        atexit.register(lambda: print("frozen", gc.get_freeze_count() > 0, file=sys.stderr))
+        from sinelab.sweep.cli import entry
+        sys.argv = ["sweep", *sys.argv[1:]]
+        entry()
+    """)
+    for args, status in ((["run", str(small_config), "-o", str(out), "-q"], 0),
+                         (["run", str(small_config), "-o", str(out)], 2)):   # exists now
+        proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
+                              text=True)
+        assert proc.returncode == status, proc.stderr
+        assert proc.stderr.splitlines()[-1] == "frozen True"
+    assert "exists" in proc.stderr.splitlines()[0]
+    with h5py.File(out, "r") as f:
+        assert int(f["sweeps/lowpass"].attrs["points_written"]) == 8
+
+
 # --------------------------------------------------------------------------------------
 # run, show, export, plot
 # --------------------------------------------------------------------------------------
