@@ -1,21 +1,31 @@
 """Campaign throughput: a 12-sweep campaign of the simulated CD drive, --jobs 1 against
---jobs 2, and what a campaign costs per sweep over running the same sweeps directly.
+--jobs 2, what a campaign costs per sweep over running the same sweeps directly, and what
+this machine itself gives two processes.
 
 Two campaigns of 12 variants (excitation 1, 2, 3, 4, 6, 9 mN x alpha 0, 10) of
 data/examples/cd-nominal-3mN.toml (80 points, 10 Hz..5 kHz): as shipped (each sweep about
 a quarter of a second here), and "long" with integration.min_s = 3 s per point (each
 sweep about two seconds), where fixed costs matter less.
 
-Each measurement is a fresh process doing what ``sweep campaign -o OUT --force --jobs N``
-does (one-thread BLAS, load and validate the campaign, run it), timed whole ("process")
-and inside run_campaign ("campaign"). The direct baseline measures the same 12 sweeps
-with sinelab.sweep.measure.run_config, one after another in one process, each into its
-own file. Per-sweep overhead: (campaign time - direct time) / 12 for --jobs 1, and
-(2 x campaign time - direct time) / 12 for --jobs 2 (the time of two lanes not spent
-measuring, per sweep).
+Each campaign measurement is a fresh process doing what ``sweep campaign -o OUT --force
+--jobs N`` does (one-thread BLAS, load and validate the campaign, run it, exit as the
+console script does), timed whole ("process") and inside run_campaign ("campaign").
+The direct baseline measures the same 12 sweeps with sinelab.sweep.measure.run_config,
+one after another in one process, each into its own file. Per-sweep overhead: (campaign
+time - direct time) / 12 for --jobs 1, and (2 x campaign time - direct time) / 12 for
+--jobs 2 (the time of two lanes not spent measuring, per sweep).
+
+The machine's own ceiling: the same direct measurement split over two independent
+processes started together (6 sweeps each, no campaign, nothing shared), against one
+process doing all 12. On this 2-vCPU virtual machine two busy processes often run well
+below twice the speed of one (the host's other guests); a campaign cannot scale better
+than that, so each repeat runs all four (direct in 1 and 2 processes, --jobs 1 and 2)
+back to back and the campaign's speed-up is also given as a fraction of the ceiling
+measured beside it.
 
 Run by hand (CI times nothing):  python bench/bench_campaign.py [--repeats 3] [--only short]
-Prints medians over the repeats, measured in one run (this machine is shared and noisy).
+Prints medians over the repeats, measured in one run (this machine is shared and noisy),
+and the repeat in which the machine scaled best.
 """
 
 from __future__ import annotations
@@ -64,18 +74,32 @@ def child_campaign(camp: str, out: str, jobs: int) -> dict:
             "rebuilds": st.rebuilds, "sweep_s": sorted(st.per_sweep_s.values())}
 
 
-def child_direct(camp: str, folder: str) -> dict:
+def child_direct(camp: str, folder: str, part: int = 0, parts: int = 1) -> dict:
+    """Variants part, part + parts, ... of the campaign, one after another with run_config."""
     from sinelab.sweep.campaign import load_campaign
     from sinelab.sweep.measure import run_config
 
     c = load_campaign(camp)
     times = []
-    for v in c.variants:
+    for v in c.variants[part::parts]:
         out = Path(folder) / f"{v.name}.h5"
         t0 = time.perf_counter()
         run_config(v.config, out, overwrite=True)
         times.append(time.perf_counter() - t0)
     return {"direct_s": sum(times), "sweep_s": sorted(times)}
+
+
+def two_processes(camp: Path, folder: Path) -> float:
+    """Wall time of two independent processes, each measuring half the sweeps directly."""
+    env = dict(os.environ, **{k: os.environ.get(k, "1") for k in BLAS})
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen([sys.executable, __file__, "--child", "direct", str(camp),
+                               str(folder / f"half{k}"), str(k), "2"], env=env,
+                              stdout=subprocess.DEVNULL) for k in range(2)]
+    for p in procs:
+        if p.wait() != 0:
+            raise SystemExit(f"direct half-run failed with status {p.returncode}")
+    return time.perf_counter() - t0
 
 
 def in_child(*args) -> tuple[dict, float]:
@@ -96,28 +120,34 @@ def main():
     if args.child:
         what, *rest = args.child
         res = child_campaign(rest[0], rest[1], int(rest[2])) if what == "campaign" else \
-            child_direct(rest[0], rest[1])
-        print(json.dumps(res))
+            child_direct(rest[0], rest[1], *map(int, rest[2:]))
+        print(json.dumps(res), flush=True)
+        import gc
+
+        gc.freeze()   # as the `sweep` console script ends (sinelab.sweep.cli.entry)
         return
     tmp = Path(tempfile.mkdtemp(prefix="bench-campaign-"))
+    for k in range(2):
+        (tmp / f"half{k}").mkdir()
     print(f"{os.cpu_count()} CPUs; medians of {args.repeats} runs; one-thread BLAS everywhere; "
           f"load average {os.getloadavg()[0]:.2f} (other work on the machine skews everything)")
     for kind in [args.only] if args.only else list(KINDS):
         camp = write_campaign(tmp, kind)
-        direct = [in_child("direct", camp, tmp)[0] for _ in range(args.repeats)]
-        d = statistics.median(r["direct_s"] for r in direct)
-        per = statistics.median(statistics.median(r["sweep_s"]) for r in direct)
+        # each repeat: direct in one process, direct in two, --jobs 1, --jobs 2, back to
+        # back, so that a slow spell of this shared machine falls on all four
+        one, two, runs = [], [], {1: [], 2: []}
+        for _ in range(args.repeats):
+            one.append(in_child("direct", camp, tmp))
+            two.append(two_processes(camp, tmp))
+            for jobs in (1, 2):
+                runs[jobs].append(in_child("campaign", camp, tmp / f"{kind}-{jobs}.h5", jobs))
+        d = statistics.median(r["direct_s"] for r, _ in one)
+        per = statistics.median(statistics.median(r["sweep_s"]) for r, _ in one)
         print(f"\n{kind}: 12 sweeps of 80 points; run_config one after another: {d:.2f} s "
               f"(a sweep {per:.2f} s)")
         print(f"{'jobs':>4} {'process_s':>9} {'load_s':>7} {'campaign_s':>10} {'rebuild_s':>9} "
               f"{'rebuilds':>8} {'overhead/sweep_s':>16}")
         walls = {}
-        # --jobs 1 and --jobs 2 alternate, so that a slow spell of this shared machine
-        # falls on both
-        runs = {1: [], 2: []}
-        for _ in range(args.repeats):
-            for jobs in (1, 2):
-                runs[jobs].append(in_child("campaign", camp, tmp / f"{kind}-{jobs}.h5", jobs))
         for jobs in (1, 2):
             rows = runs[jobs]
             pw = statistics.median(w for _, w in rows)
@@ -127,11 +157,22 @@ def main():
             print(f"{jobs:4d} {pw:9.2f} {statistics.median(r['load_s'] for r, _ in rows):7.2f} "
                   f"{cw:10.2f} {statistics.median(r['rebuild_s'] for r, _ in rows):9.2f} "
                   f"{statistics.median(r['rebuilds'] for r, _ in rows):8.0f} {over:16.3f}")
-        ratio = statistics.median(a[1] / b[1] for a, b in zip(runs[1], runs[2]))
+        speed = [a[1] / b[1] for a, b in zip(runs[1], runs[2])]
+        ceiling = [w1 / w2 for (_, w1), w2 in zip(one, two)]
         print(f"speed-up --jobs 2 over --jobs 1: {walls[1][0] / walls[2][0]:.2f}x (process), "
               f"{walls[1][1] / walls[2][1]:.2f}x (campaign), median of the paired process "
-              f"ratios {ratio:.2f}x; ideal on 2 cores 2x "
-              f"(load average now {os.getloadavg()[0]:.2f})")
+              f"ratios {statistics.median(speed):.2f}x; ideal on 2 cores 2x")
+        print(f"the machine's ceiling (12 direct sweeps in one process / in two): median "
+              f"{statistics.median(ceiling):.2f}x, per repeat "
+              + ", ".join(f"{c:.2f}" for c in ceiling))
+        print(f"speed-up as a fraction of the ceiling beside it: median "
+              f"{statistics.median(a / c for a, c in zip(speed, ceiling)):.0%}; per repeat "
+              + ", ".join(f"{a:.2f}/{c:.2f}" for a, c in zip(speed, ceiling)))
+        best = max(range(args.repeats), key=lambda k: ceiling[k])
+        print(f"when the machine scaled best (ceiling {ceiling[best]:.2f}x): --jobs 2 "
+              f"{speed[best]:.2f}x (process), "
+              f"{runs[1][best][0]['campaign_s'] / runs[2][best][0]['campaign_s']:.2f}x "
+              f"(campaign) (load average now {os.getloadavg()[0]:.2f})")
 
 
 if __name__ == "__main__":
