@@ -16,8 +16,8 @@ time - direct time) / 12 for --jobs 1, and (2 x campaign time - direct time) / 1
 --jobs 2 (the time of two lanes not spent measuring, per sweep).
 
 The machine's own ceiling: the same direct measurement split over two independent
-processes started together (6 sweeps each, no campaign, nothing shared), against one
-process doing all 12. On this 2-vCPU virtual machine two busy processes often run well
+processes started together (no campaign, nothing shared; the halves balanced on the sweep
+times of the one-process run beside it), against one process doing all 12. On this 2-vCPU virtual machine two busy processes often run well
 below twice the speed of one (the host's other guests); a campaign cannot scale better
 than that, so each repeat runs all four (direct in 1 and 2 processes, --jobs 1 and 2)
 back to back and the campaign's speed-up is also given as a fraction of the ceiling
@@ -74,28 +74,44 @@ def child_campaign(camp: str, out: str, jobs: int) -> dict:
             "rebuilds": st.rebuilds, "sweep_s": sorted(st.per_sweep_s.values())}
 
 
-def child_direct(camp: str, folder: str, part: int = 0, parts: int = 1) -> dict:
-    """Variants part, part + parts, ... of the campaign, one after another with run_config."""
+def child_direct(camp: str, folder: str, which: str = "") -> dict:
+    """The variants numbered in ``which`` ("0,3,4"; all when empty), one after another
+    with run_config."""
     from sinelab.sweep.campaign import load_campaign
     from sinelab.sweep.measure import run_config
 
     c = load_campaign(camp)
+    picked = [c.variants[int(k)] for k in which.split(",")] if which else c.variants
     times = []
-    for v in c.variants[part::parts]:
+    for v in picked:
         out = Path(folder) / f"{v.name}.h5"
         t0 = time.perf_counter()
         run_config(v.config, out, overwrite=True)
         times.append(time.perf_counter() - t0)
-    return {"direct_s": sum(times), "sweep_s": sorted(times)}
+    return {"direct_s": sum(times), "sweep_s": sorted(times), "each_s": times}
 
 
-def two_processes(camp: Path, folder: Path) -> float:
-    """Wall time of two independent processes, each measuring half the sweeps directly."""
+def balanced_halves(each_s: list[float]) -> list[list[int]]:
+    """The variants split in two by their measured times, longest first onto the less
+    loaded half: a static split the pool's dynamic one need not beat."""
+    halves: list[list[int]] = [[], []]
+    load = [0.0, 0.0]
+    for k in sorted(range(len(each_s)), key=lambda k: -each_s[k]):
+        h = load.index(min(load))
+        halves[h].append(k)
+        load[h] += each_s[k]
+    return halves
+
+
+def two_processes(camp: Path, folder: Path, each_s: list[float]) -> float:
+    """Wall time of two independent processes started together, each measuring half the
+    sweeps directly (halves balanced on the times of the one-process run)."""
     env = dict(os.environ, **{k: os.environ.get(k, "1") for k in BLAS})
     t0 = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, __file__, "--child", "direct", str(camp),
-                               str(folder / f"half{k}"), str(k), "2"], env=env,
-                              stdout=subprocess.DEVNULL) for k in range(2)]
+                               str(folder / f"half{k}"), ",".join(map(str, half))], env=env,
+                              stdout=subprocess.DEVNULL)
+             for k, half in enumerate(balanced_halves(each_s))]
     for p in procs:
         if p.wait() != 0:
             raise SystemExit(f"direct half-run failed with status {p.returncode}")
@@ -120,7 +136,7 @@ def main():
     if args.child:
         what, *rest = args.child
         res = child_campaign(rest[0], rest[1], int(rest[2])) if what == "campaign" else \
-            child_direct(rest[0], rest[1], *map(int, rest[2:]))
+            child_direct(*rest)
         print(json.dumps(res), flush=True)
         import gc
 
@@ -138,7 +154,7 @@ def main():
         one, two, runs = [], [], {1: [], 2: []}
         for _ in range(args.repeats):
             one.append(in_child("direct", camp, tmp))
-            two.append(two_processes(camp, tmp))
+            two.append(two_processes(camp, tmp, one[-1][0]["each_s"]))
             for jobs in (1, 2):
                 runs[jobs].append(in_child("campaign", camp, tmp / f"{kind}-{jobs}.h5", jobs))
         d = statistics.median(r["direct_s"] for r, _ in one)
