@@ -22,6 +22,8 @@ from sinelab.data.journal import Journal, read_records
 from sinelab.sweep.campaign import journal_dir, load_campaign, read_campaign_index, rebuild
 from sinelab.sweep.campaign_journal import measure_variant
 
+import test_campaign as campaign_tests
+
 # -- journal syncing -------------------------------------------------------------------
 
 
@@ -104,29 +106,9 @@ def test_a_bad_sync_interval_is_refused(tmp_path, bad):
 
 # -- refreshing running sweeps in the rebuilt output -----------------------------------
 
-LTI_SWEEP = """
-name = "lowpass"
-[instrument]
-kind = "sim:lti"
-sample_rate_hz = 8000.0
-numerator = [628.3185307179587]
-denominator = [1.0, 628.3185307179587]
-[excitation]
-channel = "x"
-amplitude = 1.0
-[frequencies]
-start_hz = 10.0
-stop_hz = 1000.0
-points = 12
-[settling]
-mode = "fixed"
-periods = 20
-[integration]
-periods = 10
-harmonics = 2
-[responses]
-H = "y/x"
-"""
+#: the campaign tests' linear sweep, 12 points instead of 6
+LTI_SWEEP = campaign_tests.LTI_SWEEP.replace("points = 6\n", "points = 12\n")
+assert "points = 12" in LTI_SWEEP
 
 
 def measure_partly(campaign, folder: Path, name: str, stop_after: int | None) -> None:
