@@ -321,6 +321,11 @@ class SweepWriter:
         if time.monotonic() - self._last_write >= self.flush_interval_s:
             self.write_pending()
 
+    def extend(self, points) -> None:
+        """Queue many points at once (a sweep written whole, from a journal); they are
+        written together by the next :meth:`write_pending` or :meth:`finish`."""
+        self._pending.extend(points)
+
     def write_pending(self) -> None:
         """Write the queued points, then raise ``points_written`` and flush."""
         if not self._pending:
@@ -341,8 +346,10 @@ class SweepWriter:
     def finish(self, status: str) -> None:
         """Write what is queued, cut the datasets to the points written, set the status."""
         self.write_pending()
-        for ds, _ in self._ds:
-            ds.resize(self.n, axis=0)
+        if self._capacity != self.n:
+            for ds, _ in self._ds:
+                ds.resize(self.n, axis=0)
+            self._capacity = self.n
         self.group.attrs["status"] = status
         self.group.attrs["finished_utc"] = utc_now()
         self.store.file.flush()

@@ -161,8 +161,7 @@ def write_sweep(store, name: str, begin, points, complete: bool, campaign_name: 
     w = store.create_sweep(name, begin["layout"], points_planned=begin["points_planned"],
                            attrs=dict(begin["attrs"], campaign=campaign_name,
                                       started_utc=begin["started_utc"], variant_key=key))
-    for p in points:
-        w.append(p)
+    w.extend(points)
     w.finish("complete" if complete else "partial")
 
 
