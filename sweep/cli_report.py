@@ -63,7 +63,8 @@ def reproduce(paper, output_dir, jobs, force, points, pdf):
 
     from sinelab.data.errors import ConfigError
 
-    from .cli import _fmt_s, _one_blas_thread
+    from .cli import _fmt_s
+    from .cli_campaign import _one_blas_thread
 
     out = Path(output_dir)
     if not out.parent.is_dir():
