@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import importlib.util
 import re
-from pathlib import Path
 
 import h5py
 import numpy as np
@@ -24,6 +23,7 @@ from sinelab.sweep.cli import main
 
 from test_campaign import (DRIVE_SWEEP, LTI_SWEEP, assert_identical, file_arrays,
                            lti_campaign, write)
+from test_cli import assert_refused, listing
 
 # --------------------------------------------------------------------------------------
 # (c) bad campaign files: refused before anything is measured
@@ -32,23 +32,6 @@ from test_campaign import (DRIVE_SWEEP, LTI_SWEEP, assert_identical, file_arrays
 @pytest.fixture
 def runner():
     return CliRunner()
-
-
-def assert_refused(result, *words) -> str:
-    """Exit 2, one line 'error: ...' on stderr, nothing on stdout, no traceback."""
-    assert result.exit_code == 2, (result.output, result.exception)
-    assert isinstance(result.exception, SystemExit)
-    lines = result.stderr.strip("\n").split("\n")
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    assert "Traceback" not in result.output and result.stdout == ""
-    for w in words:
-        assert w in lines[0], (w, lines[0])
-    return lines[0]
-
-
-def listing(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
-            if p.is_file()}
 
 
 BAD = {
