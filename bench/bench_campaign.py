@@ -17,11 +17,11 @@ time - direct time) / 12 for --jobs 1, and (2 x campaign time - direct time) / 1
 
 The machine's own ceiling: the same direct measurement split over two independent
 processes started together (no campaign, nothing shared; the halves balanced on the sweep
-times of the one-process run beside it), against one process doing all 12. On this 2-vCPU virtual machine two busy processes often run well
-below twice the speed of one (the host's other guests); a campaign cannot scale better
-than that, so each repeat runs all four (direct in 1 and 2 processes, --jobs 1 and 2)
-back to back and the campaign's speed-up is also given as a fraction of the ceiling
-measured beside it.
+times of the one-process run beside it), against one process doing all 12. On this 2-vCPU
+virtual machine two busy processes often run well below twice the speed of one (the
+host's other guests); a campaign cannot scale much better than that, so each repeat runs
+all four (direct in 1 and 2 processes, --jobs 1 and 2) back to back and the campaign's
+speed-up is also given as a fraction of the ceiling measured beside it.
 
 Run by hand (CI times nothing):  python bench/bench_campaign.py [--repeats 3] [--only short]
 Prints medians over the repeats, measured in one run (this machine is shared and noisy),
@@ -103,10 +103,14 @@ def balanced_halves(each_s: list[float]) -> list[list[int]]:
     return halves
 
 
+def _one_blas_thread_env() -> dict:
+    return dict(os.environ, **{k: os.environ.get(k, "1") for k in BLAS})
+
+
 def two_processes(camp: Path, folder: Path, each_s: list[float]) -> float:
     """Wall time of two independent processes started together, each measuring half the
     sweeps directly (halves balanced on the times of the one-process run)."""
-    env = dict(os.environ, **{k: os.environ.get(k, "1") for k in BLAS})
+    env = _one_blas_thread_env()
     t0 = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, __file__, "--child", "direct", str(camp),
                                str(folder / f"half{k}"), ",".join(map(str, half))], env=env,
@@ -119,7 +123,7 @@ def two_processes(camp: Path, folder: Path, each_s: list[float]) -> float:
 
 
 def in_child(*args) -> tuple[dict, float]:
-    env = dict(os.environ, **{k: os.environ.get(k, "1") for k in BLAS})
+    env = _one_blas_thread_env()
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, __file__, "--child", *map(str, args)], env=env,
                           capture_output=True, text=True, check=True)

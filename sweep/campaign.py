@@ -14,7 +14,7 @@ A campaign file (TOML)::
     # "instrument.alpha" = 0.0
 
 Crash safety (the design). Every point is appended to a per-sweep **journal**
-(:mod:`sinelab.data.journal`, records with checksums, fsync-ed at least every
+(:mod:`sinelab.data.journal`, records with checksums, fsync-ed about every
 ``SYNC_INTERVAL_S`` and when a sweep ends) before it counts as done; a kill at any moment
 leaves at most a torn last record, which is ignored. The HDF5 output is never written in
 place: it is rebuilt from the journals into a temporary file and renamed over the old one
@@ -421,17 +421,21 @@ def _run_locked(campaign, out, folder, jobs, client, progress, checkpoint_s,
     # time of the last rebuild, its duration, time of the last refresh of running sweeps
     last = [-float("inf"), 0.0, -float("inf")]
 
+    def interval() -> float:
+        """Seconds between rebuilds: checkpoint_s, but no more than about 5 % of the time
+        in rebuilds (they grow with the campaign)."""
+        return max(checkpoint_s, 20.0 * last[1])
+
     def due_in() -> float:
-        """Seconds until the next rebuild is due: every checkpoint_s, but no more than
-        about 5 % of the time in rebuilds (they grow with the campaign)."""
-        return max(checkpoint_s, 20.0 * last[1]) - (time.perf_counter() - last[0])
+        """Seconds until the next rebuild is due."""
+        return interval() - (time.perf_counter() - last[0])
 
     def checkpoint(force: bool = False) -> None:
         if force or due_in() <= 0:
             ts = time.perf_counter()
             # running sweeps are refreshed every PARTIAL_EVERY checkpoints' time, and by
             # the first and last rebuilds
-            partial = force or ts - last[2] >= PARTIAL_EVERY * max(checkpoint_s, 20.0 * last[1])
+            partial = force or ts - last[2] >= PARTIAL_EVERY * interval()
             n = rebuild(campaign, out, predictor, refresh_partial=partial)
             stats.rebuilds += 1
             last[0] = time.perf_counter()

@@ -108,12 +108,15 @@ def rebuild(campaign: Campaign, output, predictor=None, *, refresh_partial: bool
                 rows.append(row)
                 if begin is None or begin.get("layout") is None:
                     continue
-                if st["complete"] and (copied(f, old, s, v.key, n) >= 0
-                                       or _copy_fragment(f, folder, s, v.key, n)):
-                    pass
-                elif not st["complete"] and not refresh_partial:
+                if st["complete"]:   # as it was in the last output or its fragment
+                    kept = copied(f, old, s, v.key, n) >= 0 or _copy_fragment(f, folder, s,
+                                                                             v.key, n)
+                elif not refresh_partial:   # running: as it was in the last output
                     n = max(copied(f, old, s, v.key, n, status="partial"), 0)
+                    kept = True
                 else:
+                    kept = False
+                if not kept:
                     points = st["points"] if st["points"] is not None else \
                         sweep_state(folder, s)["points"][:n]
                     write_sweep(store, s, begin, points, st["complete"], campaign.name, v.key)

@@ -9,6 +9,7 @@ HDF5 file read with plain h5py.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -120,10 +121,8 @@ def measure_partly(campaign, folder: Path, name: str, stop_after: int | None) ->
         if stop_after is not None and point.index + 1 >= stop_after:
             raise KeyboardInterrupt
 
-    try:
+    with contextlib.suppress(KeyboardInterrupt):   # the stop: the sweep is left partial
         measure_variant(v.table, str(folder), progress=progress)
-    except KeyboardInterrupt:
-        pass
 
 
 def file_points(path: Path) -> dict[str, tuple[str, list[float]]]:
