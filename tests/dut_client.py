@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass
 from typing import Self
 
@@ -117,6 +118,7 @@ class DutClient:
                                                         is_terminal=True) for i in (1, 2)]
         self._state = self._make_state(**self._defaults)
         self._pending: _State | None = None
+        self._stall: tuple[int, float] | None = None  # (at frame, seconds)
         self._applied = threading.Event()
         self._configure_lock = threading.Lock()
         self.frames = 0
@@ -173,6 +175,11 @@ class DutClient:
         st = self._state
         self.configure(timeout=timeout, b=st.b, a=st.a, gain=st.gain, clip=st.clip,
                        delay=st.delay)
+
+    def stall_once(self, seconds: float, *, after_frames: int = 0) -> None:
+        """Sleep `seconds` in one process cycle, the first once `after_frames` more
+        frames have run: in real time a cycle that misses its deadline, an xrun."""
+        self._stall = (self.frames + int(after_frames), float(seconds))
 
     @property
     def b(self) -> np.ndarray:
@@ -244,6 +251,10 @@ class DutClient:
             out2[:] = both[:frames]
             st.line = both[frames:]
         self.frames += frames
+        stall = self._stall
+        if stall is not None and self.frames >= stall[0]:
+            self._stall = None
+            time.sleep(stall[1])
 
     def _on_shutdown(self, status, reason) -> None:
         self.shutdown_reason = str(reason)

@@ -807,8 +807,9 @@ def playrec(signal_out: np.ndarray, *, device: int | str = DUT_DEVICE, samplerat
     recorded : numpy.ndarray, shape (frames + extra_frames, channels), float32
     wall_s : float
         Seconds from starting the stream until its callback finished.
-    statuses : list of str
-        The non-empty callback status flags seen, e.g. "input overflow".
+    statuses : list of (int, str)
+        The non-empty callback status flags seen, e.g. "input overflow", each with
+        the frame of `recorded` at which that callback started.
     """
     import sounddevice as sd
 
@@ -817,13 +818,13 @@ def playrec(signal_out: np.ndarray, *, device: int | str = DUT_DEVICE, samplerat
     recorded = np.zeros_like(played)
     total = len(played)
     position = 0
-    statuses: list[str] = []
+    statuses: list[tuple[int, str]] = []
     done = threading.Event()
 
     def callback(indata, outdata, frames, time_info, status):
         nonlocal position
         if status:
-            statuses.append(str(status))
+            statuses.append((position, str(status)))
         n = min(frames, total - position)
         outdata[:n] = played[position:position + n]
         outdata[n:] = 0

@@ -131,16 +131,85 @@ def test_freewheel_runs_are_bit_identical_and_faster_than_real_time(jack, dut,
     assert speedup > 2
 
 
-def test_real_time_run_matches_too(jack, dut):
+#: real-time attempts before the xrun-tolerant check is used instead of bit-exactness
+REAL_TIME_ATTEMPTS = 3
+XRUN_FLAGS = "input overflow, output underflow"  # what PortAudio's JACK API reports
+
+
+def _disturbed_periods(recorded: np.ndarray, expected: np.ndarray, period: int) -> list[int]:
+    """Indices of the JACK periods (from frame 0) where `recorded` differs from `expected`."""
+    bad = np.flatnonzero(recorded != expected)
+    return sorted(set((bad // period).tolist()))
+
+
+def _check_round_trip_with_xruns(dut, x: np.ndarray, recorded: np.ndarray,
+                                 statuses: list[tuple[int, str]], period: int) -> list[int]:
+    """The truths of `_check_round_trip` for a run with flagged xruns; the disturbed periods.
+
+    A missed cycle disturbs the round trip near the callback that reports it (frame
+    F): channel 2 must be exact outside whole, period-aligned blocks, at most two per
+    flag, none before the first F - 2 periods; channel 1 must match `lfilter` outside
+    [first F - 2 periods, last F + 12 periods]. The DUT's resonance (1 kHz, damping
+    0.05) decays with a time constant of 153 samples, so 12 periods take a stale
+    period's error from order 1 far below the 1e-6 tolerance.
+    """
+    assert statuses and all(s == XRUN_FLAGS for _, s in statuses), statuses
+    total = len(recorded)
+    lag = period  # the feedback connection's latency, as in freewheel
+    periods = _disturbed_periods(recorded[:, 1], _delayed(x[:, 1], lag, total), period)
+    frames = [f for f, _ in statuses]
+    first, last = min(frames) - 2 * period, max(frames) + 12 * period
+    assert len(periods) <= 2 * len(statuses), (periods, statuses)
+    assert all(p * period >= first for p in periods), (periods, statuses)
+    x1 = np.concatenate([x[:, 0].astype(np.float64), np.zeros(total - len(x))])
+    y1 = _delayed(sps.lfilter(dut.b, dut.a, x1), lag, total)
+    outside = np.ones(total, bool)
+    outside[max(first, 0):last] = False
+    assert first > lag and outside.sum() >= 16 * period  # the check covers real signal
+    np.testing.assert_allclose(recorded[outside, 0], y1[outside], rtol=0, atol=1e-6)
+    return periods
+
+
+def test_real_time_run_matches_too(jack, dut, record_property):
+    """Clocked by the dummy driver, not freewheeling: the same truths as in freewheel.
+
+    A real-time cycle can miss its deadline on this shared host. JACK then reports an
+    xrun, which PortAudio passes to the callback as "input overflow, output
+    underflow", and a period of the round trip may carry stale samples. A run with no
+    flag must match bit for bit; a flagged run is repeated, and if every attempt was
+    flagged the last one must pass `_check_round_trip_with_xruns`.
+    """
     x = _noise(jack.rate, seconds=0.5)
     assert not jack.freewheeling
-    recorded, wall, statuses = playrec(x, device=DUT_DEVICE, samplerate=jack.rate,
-                                       extra_frames=EXTRA)
-    assert _check_round_trip(dut, x, recorded) == jack.period
-    # clocked by the dummy driver: it cannot be much faster than the audio lasts
-    assert wall > 0.9 * len(recorded) / jack.rate
+    flagged = []
+    for _attempt in range(REAL_TIME_ATTEMPTS):
+        dut.reset()
+        recorded, wall, statuses = playrec(x, device=DUT_DEVICE, samplerate=jack.rate,
+                                           extra_frames=EXTRA)
+        # clocked by the dummy driver: it cannot be much faster than the audio lasts
+        assert wall > 0.9 * len(recorded) / jack.rate
+        if not statuses:
+            assert _check_round_trip(dut, x, recorded) == jack.period
+            break
+        flagged.append(len(statuses))
+    else:
+        _check_round_trip_with_xruns(dut, x, recorded, statuses, jack.period)
+    record_property("real_time_xrun_flags", flagged)
     print(f"real time: {len(recorded) / jack.rate:.3f} s of audio in {wall:.3f} s, "
-          f"status flags {statuses}")
+          f"flagged callbacks per attempt {flagged}")
+
+
+def test_a_missed_deadline_is_flagged_and_confined_to_whole_periods(jack, dut):
+    """The DUT client sleeps 20 ms (four periods) in one cycle, 8000 frames in: the
+    callback sees the xrun flag, and the round trip is exact away from it, which is
+    what the real-time test above relies on when every attempt is flagged."""
+    x = _noise(jack.rate, seconds=0.5)
+    dut.reset()
+    dut.stall_once(0.02, after_frames=8000)
+    recorded, _, statuses = playrec(x, device=DUT_DEVICE, samplerate=jack.rate,
+                                    extra_frames=EXTRA)
+    _check_round_trip_with_xruns(dut, x, recorded, statuses, jack.period)
+    assert dut.shutdown_reason is None
 
 
 def test_blocksize_other_than_the_period_adds_its_latency(jack, dut):
