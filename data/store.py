@@ -54,6 +54,8 @@ from .frf import ChannelData, FRFDataset, FRFPoint, ResponseData, ResponseSpec
 
 FORMAT = "sinelab"
 FORMAT_VERSION = 1
+#: a sweep's prediction is stored beside it as NAME + this (campaigns with predict = true)
+PREDICTION_SUFFIX = "-pred"
 
 
 def software_version() -> str:

@@ -19,11 +19,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from sinelab.data.errors import ConfigError
 from sinelab.data.frf import FRFDataset
+from sinelab.data.store import PREDICTION_SUFFIX
 
 from .fit_result import FitResult
 
-#: suffix of a stored prediction's name
-PREDICTION_SUFFIX = "-pred"
 _INTEGER = ("delay_samples", "seed")
 
 

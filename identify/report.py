@@ -31,14 +31,13 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from sinelab.data.errors import ConfigError, StoreError
+from sinelab.data.store import PREDICTION_SUFFIX
 
 from .compare import DF_THD_MAX, Comparison, compare
 from .dfmeasure import MeasuredDF, measured_df
 from .stability import CircleCriterion, Margins, circle_criterion, dataset_margins, \
     g_from_linear_limits
 
-#: suffix of the prediction paired with a measured sweep
-PREDICTION_SUFFIX = "-pred"
 #: further predictions paired with a measured sweep NAME, by suffix: a fitted model's curve
 #: (``sweep fit --curves``) and the harmonic-balance prediction (``sweep predict --method hb
 #: --suffix -hb``); their kinds name them in figures ("fitted|LABEL|R", "hb|LABEL|R") and tables

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sinelab.data.errors import ConfigError, StoreError
+from sinelab.data.store import PREDICTION_SUFFIX
 
 from .campaign_journal import _sweep_summary, journal_dir, sweep_state
 
@@ -123,7 +124,7 @@ def rebuild(campaign: Campaign, output, predictor=None, *, refresh_partial: bool
                 row["points"] = n   # what the file holds
                 total[0] += n
             if campaign.predict and all_complete:
-                names = [f"{s}-pred" for s in v.sweep_names()]
+                names = [s + PREDICTION_SUFFIX for s in v.sweep_names()]
                 if all(copied(f, old, name, v.key, None) >= 0 for name in names):
                     continue
                 for name in names:   # some copied, some not: write them all afresh
@@ -138,7 +139,8 @@ def rebuild(campaign: Campaign, output, predictor=None, *, refresh_partial: bool
                 with open_instrument(v.config.instrument) as inst:
                     layout = _replace(layout_for(inst, v.config), flags=(), extra=predictor.extra)
                 for plan, points in _predictions(v, predictor):
-                    w = store.create_sweep(f"{plan.name}-pred", layout, points_planned=len(points),
+                    w = store.create_sweep(plan.name + PREDICTION_SUFFIX, layout,
+                                           points_planned=len(points),
                                            attrs={**predictor.attrs,
                                                   "variant": v.name, "campaign": campaign.name,
                                                   "direction": plan.direction,
