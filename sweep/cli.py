@@ -107,6 +107,16 @@ def _measure(cfg, output, *, append=False, force=False, quiet=False):
     return stats
 
 
+def _noise_limited_note(stats) -> str | None:
+    """A line on the settled points whose estimated transient exceeds the tolerance."""
+    if not stats.noise_limited:
+        return None
+    return (f"note: {stats.noise_limited} settled point(s) met the settling tolerance only "
+            f"within the noise allowance: estimated transient up to "
+            f"{stats.noise_limited_max:.2g} (relative); diagnostics/transient in the file "
+            f"has it per point")
+
+
 def _summary_line(d: dict) -> str:
     flagged = f", {d['unsettled']} unsettled" if d["unsettled"] else ""
     return (f"{d['name']:<24} {d['kind']:<11} {d['status']:<8} {d['points']:>4}/"
@@ -131,6 +141,8 @@ def run(config, output, append, force, quiet):
     click.echo(f"wrote {', '.join(stats.sweeps)} to {output}: {stats.points} points, "
                f"{stats.unsettled} unsettled, {_fmt_s(stats.signal_s)} of excitation in "
                f"{_fmt_s(stats.wall_s)}")
+    if note := _noise_limited_note(stats):
+        click.echo(note)
 
 
 @main.command()
@@ -446,6 +458,8 @@ def demo(output_dir):
     err_db = np.max(np.abs(20 * np.log10(np.abs(h / ref))))
     err_deg = np.max(np.abs(np.degrees(np.angle(h / ref))))
     click.echo(f"wrote {h5} ({stats.points} points, {stats.unsettled} unsettled) and {png}")
+    if note := _noise_limited_note(stats):
+        click.echo(note)
     click.echo(f"largest deviation from the exact response: {err_db:.2g} dB, {err_deg:.2g} deg "
                f"(noise_rms = {inst.get('noise_rms', 0)})")
     click.echo(f"next: sweep show {h5}; sweep export {h5} -o demo.csv; sweep plan {path}")

@@ -67,6 +67,11 @@ class RunStats:
     blocks: int = 0
     points: int = 0
     unsettled: int = 0
+    #: settled points whose estimated transient exceeds the tolerance: they passed only
+    #: within the noise allowance, which ringing of other modes can inflate
+    noise_limited: int = 0
+    #: the largest estimated relative transient among those points
+    noise_limited_max: float = 0.0
     repeats: int = 0
     sweeps: list[str] = field(default_factory=list)
 
@@ -287,6 +292,10 @@ class Engine:
                         sink.point(plan, point)
                         self.stats.points += 1
                         self.stats.unsettled += not point.settled
+                        if point.settled and point.transient > plan.settling.tolerance:
+                            self.stats.noise_limited += 1
+                            self.stats.noise_limited_max = max(self.stats.noise_limited_max,
+                                                               point.transient)
                         if self.progress is not None:
                             self.progress(plan, p, k + 1, self.stats.signal_s)
                     status = "complete"

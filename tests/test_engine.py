@@ -79,15 +79,63 @@ def test_adaptive_settling_meets_1e3_db_on_light_resonance():
                        frequency_hz=frequency_grid(start_hz=10, stop_hz=1000, points=60),
                        amplitude=1.0, settling=Settling(mode="adaptive", tolerance=3e-5),
                        integration=Integration(periods=10, harmonics=2))
-    sink, _ = run(inst, plans)
+    sink, stats = run(inst, plans)
     f, err_db, err_deg, settled = errors(sink.points["res"], num, den)
     assert len(f) == 60 and sink.status["res"] == "complete"
     assert err_db.max() < 1e-3, f"worst {err_db.max():.2e} dB at {f[err_db.argmax()]:.1f} Hz"
     assert err_deg.max() < 0.01, f"worst {err_deg.max():.2e} deg at {f[err_deg.argmax()]:.1f} Hz"
     assert settled.all()
+    assert stats.noise_limited == 0  # noise-free: every point met the tolerance itself
     # the resonance needs far longer settling than the 5-period minimum
     sb = {round(p.frequency_hz): p.settle_s for p in sink.points["res"]}
     assert max(sb.values()) > 20 * 5 / 100.0
+
+
+def three_mode_tf():
+    """Lightly damped modes at 50, 300 and 1200 Hz (zeta 0.02, 0.05, 0.1), zeros at 120
+    and 700 Hz, unit DC gain: (numerator, denominator) in s."""
+    def pair(f_hz, zeta):
+        w = 2 * np.pi * f_hz
+        return [1.0, 2 * zeta * w, w * w]
+
+    den = np.polymul(np.polymul(pair(50, 0.02), pair(300, 0.05)), pair(1200, 0.1))
+    num = np.polymul(pair(120, 0.04), pair(700, 0.08))
+    return num * den[-1] / num[-1], den
+
+
+def test_points_that_pass_only_within_the_noise_allowance_are_counted():
+    """A known limit of adaptive settling: after a step, the ringing of modes away from
+    the excitation frequency sits in the block residual and inflates the noise
+    allowance, so a point can pass with a transient far above the tolerance (here, 20
+    points 5 Hz..8 kHz at tolerance 1e-4, by up to tens of percent above 1 kHz). The
+    check's own estimate of that transient is stored per point; the engine counts the
+    settled points whose estimate exceeds the tolerance (``RunStats.noise_limited``),
+    and every point that scipy's ZOH model shows to be off by more than 3x the
+    tolerance must be among them, its estimate within a factor of 10 of the error."""
+    num, den = three_mode_tf()
+    inst = open_instrument({"kind": "sim:lti", "sample_rate_hz": 20_000.0,
+                            "numerator": num.tolist(), "denominator": den.tolist()})
+    tol = 1e-4
+    plans = make_plans(name="modes", sample_rate_hz=20_000.0, excitation_channel="x",
+                       frequency_hz=frequency_grid(start_hz=5, stop_hz=8000, points=20),
+                       amplitude=1.0, settling=Settling(mode="adaptive", tolerance=tol,
+                                                        max_s=5.0),
+                       integration=Integration(periods=10, harmonics=2))
+    sink, stats = run(inst, plans)
+    pts = sink.points["modes"]
+    f = np.array([p.frequency_hz for p in pts])
+    h = np.array([p.response["H"] for p in pts])
+    err = np.abs(h / zoh_reference(num, den, 20_000.0, 0, f) - 1)
+    transient = np.array([p.transient for p in pts])
+    settled = np.array([p.settled for p in pts])
+    counted = settled & (transient > tol)
+    assert stats.noise_limited == counted.sum() >= 1
+    assert stats.noise_limited_max == transient[counted].max()
+    off = settled & (err > 3 * tol)
+    assert off.any() and not (off & ~counted).any(), f[off & ~counted]
+    assert np.all(np.abs(np.log10(err[off] / transient[off])) < 1.0)
+    # and the points the count leaves out did meet the tolerance (within 3x)
+    assert np.all(err[settled & ~counted] < 3 * tol)
 
 
 def test_short_fixed_settling_is_flagged():
