@@ -216,12 +216,24 @@ class Engine:
                 u_res = np.median(np.sqrt(ests.residual_ss / est.dof), axis=0) * est.unit_u[0] \
                     if est.dof > 0 else np.full(len(self.channels), np.nan)
             # the first block of a point also holds the non-modal part of the step
-            # (delay lines, feedthrough): leave it out of the transient fit
-            history = np.stack([z[:, 0] for z in z_rows[1:]])
-            settled, transient = steady.check(history, nb, u_res, tol)
-            if settled or m + lag >= last:
+            # (delay lines, feedthrough): leave it out of the transient fit; the check
+            # looks at the last `steady.HISTORY` blocks at most
+            first = max(1, len(z_rows) - max(nb, steady.HISTORY))
+            history = np.stack([z[:, 0] for z in z_rows[first:]])
+            rms = None
+            if est.dof > 0:
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    rms = np.sqrt(np.stack(ss_rows[first:]) / est.dof)
+            final = m + lag >= last
+            settled, transient = steady.check(history, nb, u_res, tol, final=final,
+                                              residual_rms=rms, dof=est.dof)
+            if settled or final:
                 break
             chunk = 1
+            if len(history) < steady.CONFIRM_BLOCKS and steady.check(history, nb, u_res,
+                                                                      tol)[0]:
+                # it waits only for the blocks of the higher-order fit: play them at once
+                chunk = min(steady.CONFIRM_BLOCKS - len(history), last - (m + lag))
         settle = m + lag - nb
         pe = combine(ests)
 

@@ -203,45 +203,19 @@ def test_noise_free_settled_run_reports_no_unsettled_points(measured):
     assert read_sweep(out).diagnostics["settled"].all()
 
 
-def test_run_notes_the_points_that_passed_only_within_the_noise_allowance(runner,
-                                                                          write_config,
-                                                                          tmp_path):
-    """The three-mode plant of test_engine: some points settle only within the noise
-    allowance; `sweep run` says how many and the largest estimated transient, the same
-    as the file's diagnostics (settled and transient > tolerance)."""
-    from test_engine import three_mode_tf
+def test_run_notes_the_points_that_passed_only_within_the_noise_allowance(runner, tmp_path):
+    """The shipped nonlinear drive at 3 mN (sensor noise): some points meet the tolerance
+    only within the noise allowance; `sweep run` says how many and the largest estimated
+    transient, the same as the file's diagnostics (settled and transient > tolerance)."""
+    from sinelab.data import shipped_path
 
-    num, den = three_mode_tf()
-    cfg = write_config(f"""
-        name = "modes"
-        [instrument]
-        kind = "sim:lti"
-        sample_rate_hz = 20000.0
-        numerator = {num.tolist()}
-        denominator = {den.tolist()}
-        [excitation]
-        channel = "x"
-        amplitude = 1.0
-        [frequencies]
-        start_hz = 5.0
-        stop_hz = 8000.0
-        points = 20
-        [settling]
-        mode = "adaptive"
-        tolerance = 1e-4
-        max_s = 5.0
-        [integration]
-        periods = 10
-        harmonics = 2
-        [responses]
-        H = "y/x"
-        """)
-    out = tmp_path / "modes.h5"
+    cfg = shipped_path("examples/cd-nominal-3mN.toml")
+    out = tmp_path / "cd.h5"
     result = ok(invoke(runner, "run", cfg, "-o", out, "-q"))
     first, note = result.stdout.strip().splitlines()
-    assert first.startswith(f"wrote modes to {out}: 20 points, 0 unsettled, ")
+    assert first.startswith(f"wrote cd-nominal-3mN to {out}: 80 points, 0 unsettled, ")
     d = read_sweep(out).diagnostics
-    counted = d["settled"] & (d["transient"] > 1e-4)
+    counted = d["settled"] & (d["transient"] > load_config(cfg).plans()[0].settling.tolerance)
     assert counted.sum() >= 1
     assert note == (f"note: {counted.sum()} settled point(s) met the settling tolerance "
                     f"only within the noise allowance: estimated transient up to "

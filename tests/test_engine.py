@@ -103,39 +103,54 @@ def three_mode_tf():
     return num * den[-1] / num[-1], den
 
 
-def test_points_that_pass_only_within_the_noise_allowance_are_counted():
-    """A known limit of adaptive settling: after a step, the ringing of modes away from
-    the excitation frequency sits in the block residual and inflates the noise
-    allowance, so a point can pass with a transient far above the tolerance (here, 20
-    points 5 Hz..8 kHz at tolerance 1e-4, by up to tens of percent above 1 kHz). The
-    check's own estimate of that transient is stored per point; the engine counts the
-    settled points whose estimate exceeds the tolerance (``RunStats.noise_limited``),
-    and every point that scipy's ZOH model shows to be off by more than 3x the
-    tolerance must be among them, its estimate within a factor of 10 of the error."""
+def three_mode_run(points, tolerance, noise_rms=0.0, seed=0):
+    """Adaptive sweep of the `three_mode_tf` plant at 20 kHz, 5 Hz..8 kHz; the points,
+    the stats and the relative errors against scipy's ZOH model."""
     num, den = three_mode_tf()
     inst = open_instrument({"kind": "sim:lti", "sample_rate_hz": 20_000.0,
-                            "numerator": num.tolist(), "denominator": den.tolist()})
-    tol = 1e-4
+                            "numerator": num.tolist(), "denominator": den.tolist(),
+                            "noise_rms": noise_rms, "seed": seed})
     plans = make_plans(name="modes", sample_rate_hz=20_000.0, excitation_channel="x",
-                       frequency_hz=frequency_grid(start_hz=5, stop_hz=8000, points=20),
-                       amplitude=1.0, settling=Settling(mode="adaptive", tolerance=tol,
+                       frequency_hz=frequency_grid(start_hz=5, stop_hz=8000, points=points),
+                       amplitude=1.0, settling=Settling(mode="adaptive", tolerance=tolerance,
                                                         max_s=5.0),
                        integration=Integration(periods=10, harmonics=2))
     sink, stats = run(inst, plans)
     pts = sink.points["modes"]
     f = np.array([p.frequency_hz for p in pts])
+    ref = zoh_reference(num, den, 20_000.0, 0, f)
     h = np.array([p.response["H"] for p in pts])
-    err = np.abs(h / zoh_reference(num, den, 20_000.0, 0, f) - 1)
-    transient = np.array([p.transient for p in pts])
-    settled = np.array([p.settled for p in pts])
-    counted = settled & (transient > tol)
-    assert stats.noise_limited == counted.sum() >= 1
-    assert stats.noise_limited_max == transient[counted].max()
-    off = settled & (err > 3 * tol)
-    assert off.any() and not (off & ~counted).any(), f[off & ~counted]
-    assert np.all(np.abs(np.log10(err[off] / transient[off])) < 1.0)
-    # and the points the count leaves out did meet the tolerance (within 3x)
-    assert np.all(err[settled & ~counted] < 3 * tol)
+    u = np.array([p.response_uncertainty["H"] for p in pts]) / np.abs(ref)
+    return pts, stats, np.abs(h / ref - 1), u
+
+
+@pytest.mark.parametrize("points, tolerance", [(40, 1e-4), (20, 1e-5)])
+def test_three_lightly_damped_modes_meet_the_tolerance(points, tolerance):
+    """Noise-free, three modes: after a step the ringing of the modes away from the
+    excitation sits in the block residual and the two-pole fit misses part of it. The
+    check must still hold every point to the tolerance against scipy's ZOH model
+    (measured: worst 0.998 and 0.985 of it, for 27 % and 46 % more excitation time;
+    before the higher-order fit and the residual rule, 20 of the 40 points and 10 of
+    the 20 were off by more than 3x the tolerance, by up to 21 % and 12 %)."""
+    pts, stats, err, _ = three_mode_run(points, tolerance)
+    assert stats.unsettled == 0
+    assert err.max() < 1.1 * tolerance, f"worst {err.max():.2e} at {err.argmax()}"
+
+
+def test_three_modes_with_noise_are_accurate_and_covered():
+    """The same plant with white noise of 1e-6 on the response, two seeds, 40 points at
+    1e-4: the error is within 1.73 standard uncertainties plus the tolerance at >= 90 %
+    of the points (measured over six seeds: 95.8 %; the old check: 97.9 %, its
+    uncertainties inflated by the ringing), and the median error is below 2x the
+    tolerance (measured 9.4e-5; the old check: 6.9e-4)."""
+    tol = 1e-4
+    errs, covered = [], []
+    for seed in (0, 1):
+        _, _, err, u = three_mode_run(40, tol, noise_rms=1e-6, seed=seed)
+        errs.append(err)
+        covered.append(err <= 1.73 * u + tol)
+    assert np.mean(np.concatenate(covered)) >= 0.9
+    assert np.median(np.concatenate(errs)) < 2 * tol
 
 
 def test_short_fixed_settling_is_flagged():

@@ -87,3 +87,78 @@ def test_every_channel_must_pass():
     h = np.concatenate((np.full((20, 1), Z_INF), history(20)), axis=1)
     settled, _ = steady.check(h, 10, np.zeros(2), tolerance=1e-4)
     assert not settled
+
+
+# -- three modes: the higher-order fit and the residual rule -------------------------------
+
+THREE = dict(rho=(0.97 * np.exp(0.3j), 0.95 * np.exp(-1.1j), 0.9 * np.exp(2.0j)),
+             c=(0.05, 0.03j, 0.04))
+
+
+@pytest.mark.parametrize("order", [4, 6])
+def test_higher_order_fit_extrapolates_three_modes_exactly(order):
+    """Three geometric sequences: the two-pole fit misses the steady value by more than
+    1e-3, a fit of 4 or 6 poles finds it to round-off, and its weights give the same
+    value from the last estimates."""
+    h = history(20, **THREE)
+    z2, _, _ = steady.extrapolate(h, np.zeros(1))
+    assert abs(z2[0] - Z_INF) > 1e-3
+    z, u, w = steady.extrapolate_order(h, np.zeros(1), order, steady.FIT_DIFFS_HIGH)
+    assert abs(z[0] - Z_INF) < 1e-12 and u[0] == 0.0
+    assert w.shape == (order + 1, 1)
+    assert abs(np.sum(w[:, 0] * h[::-1, 0][:order + 1]) - z[0]) < 1e-12
+
+
+@pytest.mark.parametrize("m", [17, 30])
+def test_three_modes_are_not_passed_on_a_residual_they_inflate(m):
+    """The ringing inflates the residual noise (u = 1e-2 here) so that the two-pole fit
+    alone would pass; once the higher-order fit has its blocks it vetoes, and reports
+    the transient left in the mean within 5 %."""
+    h = history(m, **THREE)
+    u = np.array([1e-2])
+    true = abs(h[-5:].mean() - Z_INF) / abs(Z_INF)
+    assert true > 1e-2
+    for final in (False, True):
+        settled, transient = steady.check(h, 5, u, tolerance=1e-4, final=final)
+        assert not settled and transient == pytest.approx(true, rel=0.05)
+
+
+def test_a_pass_on_the_noise_allowance_waits_for_the_higher_order_fit():
+    """With 7 blocks the two-pole fit passes the three-mode history on the allowance:
+    the check waits (not settled) while blocks can still come, and judges with what it
+    has when none can (fixed settling: the documented limit of a short check)."""
+    h = history(7, **THREE)
+    u = np.array([1e-2])
+    assert not steady.check(h, 5, u, tolerance=1e-4, final=False)[0]
+    assert steady.check(h, 5, u, tolerance=1e-4, final=True)[0]
+    # and a settled history (the modes decayed below 1e-9) passes without waiting
+    late = history(1000, **THREE)[-30:]
+    assert steady.check(late, 5, u, tolerance=1e-4, final=False)[0]
+
+
+def test_residual_decaying_alarms_rarely_on_noise_and_sees_ringing(rng):
+    """Stationary white noise (block residual sums of squares ~ chi2(dof)): false
+    alarms in under 0.1 % of 20000 windows of 16 blocks, at dof 4, 15 and 60; a residual
+    power shrinking by 30 % per block is seen in at least 98 % of them (measured 99.4 %
+    at dof 4, all at 15 and 60); with fewer than 6 blocks, never."""
+    for dof in (4, 15, 60):
+        r2 = rng.chisquare(dof, size=(16, 20000)) / dof
+        assert np.mean(steady.residual_decaying(np.sqrt(r2), dof)) < 1e-3
+        shrinking = np.sqrt(r2 * (0.7 ** np.arange(16))[:, None])
+        assert np.mean(steady.residual_decaying(shrinking, dof)) > 0.98
+    assert not steady.residual_decaying(np.geomspace(1, 1e-6, 5)[:, None], 15).any()
+
+
+def test_pure_noise_passes_while_blocks_can_still_come(rng):
+    """As `test_pure_noise_passes_and_does_not_fake_a_transient`, through the rules that
+    only apply while more blocks can come: 20 blocks, a stationary residual (chi2 with
+    15 degrees of freedom), tolerance far below the noise: at least 99.5 % of 2000 pass."""
+    u, dof = 1e-3, 15
+    fails = 0
+    for _ in range(2000):
+        h = history(20, c=(), noise=u, rng=rng)
+        rms = np.sqrt(rng.chisquare(dof, size=(20, 1)) / dof)
+        ok, _ = steady.check(h, 10, np.array([u]), tolerance=1e-6, final=False,
+                             residual_rms=rms, dof=dof)
+        fails += not ok
+    assert fails / 2000 < 0.005
