@@ -25,13 +25,14 @@ of one or two modes does not).
 Several modes. The ringing of modes away from the excitation frequency is in the block
 residual too, so with three modes both noise levels can be inflated by the transient
 itself, and the two-pole fit misses part of it: a point could pass with a transient far
-above the tolerance. Two rules close that gap. Once ``HISTORY`` blocks exist, a
+above the tolerance. Two rules close that gap. Once ``CONFIRM_BLOCKS`` estimates exist, a
 recursion of ``ORDER_MAX`` poles over the last ``FIT_DIFFS_HIGH`` differences (three
 modes) must agree as well (`extrapolate_order`; a recursion that does not converge, a
 persistent oscillation of the estimates as a nonlinear loop can show, has no steady
-value and does not veto). And a pass that needs the noise allowance (estimated
-transient above the tolerance) waits for that fit, and for the block residual to stop
-shrinking (`residual_decaying`): a residual that is still decaying is ringing, not
+value and does not veto); a pass that needs the noise allowance (estimated transient
+above the tolerance) waits for that fit. And a pass whose residual matters (it carries
+the allowance, or its noise level is above the tolerance) waits until the block residual
+stops shrinking (`residual_decaying`): a residual that is still decaying is ringing, not
 noise. When no more blocks can come (``final``), the check judges with what it has.
 """
 

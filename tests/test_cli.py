@@ -204,9 +204,11 @@ def test_noise_free_settled_run_reports_no_unsettled_points(measured):
 
 
 def test_run_notes_the_points_that_passed_only_within_the_noise_allowance(runner, tmp_path):
-    """The shipped nonlinear drive at 3 mN (sensor noise): some points meet the tolerance
-    only within the noise allowance; `sweep run` says how many and the largest estimated
-    transient, the same as the file's diagnostics (settled and transient > tolerance)."""
+    """The shipped nonlinear drive at 3 mN (noise-free, but the dead zone's distortion
+    beyond the fitted harmonics stays in the block residual, which does not decay): some
+    points meet the tolerance only within that allowance; `sweep run` says how many and
+    the largest estimated transient, the same as the file's diagnostics (settled and
+    transient > tolerance)."""
     from sinelab.data import shipped_path
 
     cfg = shipped_path("examples/cd-nominal-3mN.toml")
