@@ -168,6 +168,16 @@ def check(history: np.ndarray, n_integration: int, u_residual: np.ndarray,
     left, scale, allow = _verdict(history, n_integration, z_inf, u_block, weights)
     ok = left <= tolerance * scale + allow
     floor = tolerance * scale + ROUNDOFF * scale
+    waiting = np.all(ok) and not final and residual_rms is not None
+    if waiting:
+        # a residual still shrinking is ringing, not noise: it must not carry the
+        # allowance, nor be so large that it could hide a transient the fits miss
+        u_res = np.nan_to_num(np.asarray(u_residual, dtype=float), nan=0.0, posinf=0.0)
+        large = K_NOISE * u_res > floor
+        shrinking = residual_decaying(residual_rms, dof)
+        if np.any(large & shrinking):   # not settled, whatever the fits below say
+            ok &= ~(large & shrinking)
+            waiting = False
     k = history.shape[0] - 1
     # the most poles (even) the last differences support with two spare equations
     order = min(ORDER_MAX, (min(k, FIT_DIFFS_HIGH) - 2) // 4 * 2)
@@ -184,13 +194,8 @@ def check(history: np.ndarray, n_integration: int, u_residual: np.ndarray,
     if np.all(ok) and not final:
         if order < ORDER_MAX:
             ok &= ~noise_pass   # a pass on the noise allowance waits for the higher order
-        if residual_rms is not None:
-            # a residual still shrinking is ringing, not noise: it must not carry the
-            # allowance, nor be so large that it could hide a transient the fits miss
-            u_res = np.nan_to_num(np.asarray(u_residual, dtype=float), nan=0.0, posinf=0.0)
-            matters = noise_pass | (K_NOISE * u_res > floor)
-            if np.any(matters):
-                ok &= ~(matters & residual_decaying(residual_rms, dof))
+        if waiting:
+            ok &= ~(noise_pass & shrinking)
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = np.where(scale > 0, left / scale, np.where(left > allow, np.inf, 0.0))
     return bool(np.all(ok)), float(np.max(rel)) if rel.size else 0.0
