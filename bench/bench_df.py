@@ -14,23 +14,13 @@ Prints medians over the repeats, measured in one run (this machine is shared and
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 
+from _timing import median_time
+
 from sinelab.identify.dfnum import describing_function
 from sinelab.instruments.models import DeadZone, Saturation
-
-
-def median_time(fn, repeats):
-    times = []
-    out = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def worst_rel(got, truth):

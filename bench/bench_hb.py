@@ -25,9 +25,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import statistics
 import tempfile
-import time
 import tomllib
 from pathlib import Path
+
+from _timing import median_time
 
 LEVELS = (0.001, 0.003, 0.009)
 
@@ -63,16 +64,6 @@ FIXED = 'mode = "fixed"\n        periods = 100'
 ADAPTIVE = 'mode = "adaptive"\n        periods = 10\n        tolerance = 1e-4\n        max_s = 2.0'
 
 
-def timed(fn, repeats):
-    times = []
-    out = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
-
-
 def main():
     ap = argparse.ArgumentParser(description="HB prediction benchmark")
     ap.add_argument("--repeats", type=int, default=3)
@@ -95,11 +86,11 @@ def main():
 
     print(f"CD drive, {args.points} frequencies 10..5000 Hz x {len(LEVELS)} levels "
           f"({n} points); medians of {args.repeats} (simulation: {args.sim_repeats})")
-    t_df, _ = timed(lambda: [predict_plan(inst, p, r) for p, r in plans], args.repeats)
+    t_df, _ = median_time(lambda: [predict_plan(inst, p, r) for p, r in plans], args.repeats)
     print(f"  DF  predict_plan:          {t_df / n * 1e3:8.3f} ms per point")
     hb = {}
     for h in (5, 9, 25, 50):
-        t, res = timed(lambda h=h: [predict_plan_hb(inst, p, r, harmonics=h) for p, r in plans],
+        t, res = median_time(lambda h=h: [predict_plan_hb(inst, p, r, harmonics=h) for p, r in plans],
                        args.repeats)
         iters = [s.iterations for _, sols in res for s in sols]
         ok = all(s.converged for _, sols in res for s in sols)
@@ -119,7 +110,7 @@ def main():
                     total += getattr(stats, "signal_s", 0.0) or 0.0
                 return total
 
-        t_sim, _ = timed(sim, args.sim_repeats)
+        t_sim, _ = median_time(sim, args.sim_repeats)
         print(f"  sim {label}: {t_sim / n * 1e3:8.3f} ms per point; ratio sim / HB: "
               + ", ".join(f"H={h} {t_sim / t:.1f}x" for h, t in hb.items()))
 

@@ -12,20 +12,9 @@ Medians of the repeats, measured in one run.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
-
-
-def timed(fn, repeats):
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+from _timing import median_time
 
 
 def main():
@@ -59,7 +48,7 @@ def main():
             predict_responses(lin, sol.gain, resp)
             return sol
 
-        t, sol = timed(run, args.repeats)
+        t, sol = median_time(run, args.repeats, warm=True)
         print(f"  {label}: closed-form DF {t * 1e3:7.1f} ms "
               f"({t / (f.size * amps.size) * 1e6:.2f} us per point); solutions per point: "
               f"max {sol.count.max()}, {int((sol.count > 1).sum())} points with several")
@@ -69,7 +58,7 @@ def main():
             continue
         user = lambda x, nl=nl: nl.phi(x)  # the same nonlinearity as a plain function
         num = lambda a, user=user: describing_function(user, a)
-        t_num, sol_n = timed(lambda: run(num), max(1, args.repeats // 2))
+        t_num, sol_n = median_time(lambda: run(num), max(1, args.repeats // 2), warm=True)
         same = np.nanmax(np.abs(sol_n.amplitude - sol.amplitude) / sol.amplitude)
         print(f"  {label}: numerical DF   {t_num * 1e3:7.1f} ms; solutions differ by "
               f"{same:.1e} relative")

@@ -62,17 +62,22 @@ def _delayed(x: np.ndarray, lag: int, length: int) -> np.ndarray:
     return out
 
 
+def _expected(dut, x: np.ndarray, lag: int, total: int) -> tuple[np.ndarray, np.ndarray]:
+    """The truths for `total` recorded frames at latency `lag`: channel 1 is lfilter over
+    the whole played signal (zero padded: the tail rings on), channel 2 the played float32
+    samples; both delayed by `lag`, zeros elsewhere."""
+    x1 = np.concatenate([x[:, 0].astype(np.float64), np.zeros(total - len(x))])
+    y1 = _delayed(sps.lfilter(dut.b, dut.a, x1), lag, total)
+    return y1, _delayed(x[:, 1], lag, total)
+
+
 def _check_round_trip(dut, x: np.ndarray, recorded: np.ndarray) -> int:
     """Check both channels against the truths; return the latency L."""
-    total = len(recorded)
     lag = _latency(recorded[:, 1], x[:, 1])
     assert 0 < lag < EXTRA
-    # channel 2: the played float32 samples, delayed by L, exactly; zeros elsewhere
-    np.testing.assert_array_equal(recorded[:, 1], _delayed(x[:, 1], lag, total))
-    # channel 1: lfilter over the whole played signal (zero padded: the tail rings on)
-    x1 = np.concatenate([x[:, 0].astype(np.float64), np.zeros(total - len(x))])
-    y1 = sps.lfilter(dut.b, dut.a, x1)
-    np.testing.assert_allclose(recorded[:, 0], _delayed(y1, lag, total), rtol=0, atol=1e-6)
+    y1, y2 = _expected(dut, x, lag, len(recorded))
+    np.testing.assert_array_equal(recorded[:, 1], y2)
+    np.testing.assert_allclose(recorded[:, 0], y1, rtol=0, atol=1e-6)
     assert np.max(np.abs(y1)) > 0.5  # the check above is not about tiny numbers
     return lag
 
@@ -156,13 +161,12 @@ def _check_round_trip_with_xruns(dut, x: np.ndarray, recorded: np.ndarray,
     assert statuses and all(s == XRUN_FLAGS for _, s in statuses), statuses
     total = len(recorded)
     lag = period  # the feedback connection's latency, as in freewheel
-    periods = _disturbed_periods(recorded[:, 1], _delayed(x[:, 1], lag, total), period)
+    y1, y2 = _expected(dut, x, lag, total)
+    periods = _disturbed_periods(recorded[:, 1], y2, period)
     frames = [f for f, _ in statuses]
     first, last = min(frames) - 2 * period, max(frames) + 12 * period
     assert len(periods) <= 2 * len(statuses), (periods, statuses)
     assert all(p * period >= first for p in periods), (periods, statuses)
-    x1 = np.concatenate([x[:, 0].astype(np.float64), np.zeros(total - len(x))])
-    y1 = _delayed(sps.lfilter(dut.b, dut.a, x1), lag, total)
     outside = np.ones(total, bool)
     outside[max(first, 0):last] = False
     assert first > lag and outside.sum() >= 16 * period  # the check covers real signal
