@@ -37,8 +37,11 @@ def loop_of(instrument):
     if getattr(instrument, "kind", "") == "sim:lti":
         from sinelab.instruments.loop import Block, Loop, Program
 
+        tf = instrument.tf
+        if hasattr(tf, "transfer_function"):   # the modal form, as one polynomial ratio
+            tf = tf.transfer_function()
         loop = Loop(name="sim:lti", inputs=("x",),
-                    blocks=(Block("H", "x", "y", instrument.tf, "zoh"),),
+                    blocks=(Block("H", "x", "y", tf, "zoh"),),
                     units={"x": instrument.channels[0].unit, "y": instrument.channels[1].unit},
                     record=(("x", "x"), ("y", "y")))
         return loop, Program(loop, instrument.sample_rate_hz)

@@ -8,6 +8,10 @@ key                 meaning                                                     
 ``sample_rate_hz``  sample rate, Hz                                             required
 ``numerator``       coefficients of ``s`` in descending powers                  required
 ``denominator``     coefficients of ``s`` in descending powers                  required
+``modes``           instead of numerator/denominator: a list of modes           none
+                    ``{frequency_hz, damping, gain = 1, velocity_gain = 0}``
+``lags``            with ``modes``: first-order lags ``{corner_hz, gain}``        none
+``direct``          with ``modes``: the feedthrough                              0
 ``delay_s``         pure delay, s (fractions of a sample are exact too)          0
 ``noise_rms``       white Gaussian noise added to the recorded ``y``, in units   0
 ``seed``            seed of the noise generator (an integer)                    0
@@ -18,7 +22,10 @@ key                 meaning                                                     
 
 Channels: ``x`` (the excitation, recorded as played) and ``y`` (the response). The
 system is the exact zero-order-hold discretisation of the transfer function
-(:meth:`sinelab.instruments.models.TransferFunction.discretise`).
+(:meth:`sinelab.instruments.models.TransferFunction.discretise`). The modal form
+(:class:`sinelab.instruments.models.ModalSystem`: ``sum gain wn^2/(s^2 + 2 zeta wn s +
+wn^2)`` plus lags and a feedthrough) is simulated from its block-diagonal state space, for
+systems of many modes over decades that a single polynomial cannot represent.
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ from sinelab.data.errors import ConfigError
 from sinelab.data.validate import Section
 
 from .base import Channel, InstrumentBase, Record
-from .models import TransferFunction
+from .models import ModalSystem, Mode, TransferFunction
 
 
 class LTIInstrument(InstrumentBase):
@@ -41,7 +48,8 @@ class LTIInstrument(InstrumentBase):
     kind = "sim:lti"
     flag_names = ()
 
-    def __init__(self, tf: TransferFunction, sample_rate_hz: float, *, noise_rms: float = 0.0,
+    def __init__(self, tf: TransferFunction | ModalSystem, sample_rate_hz: float, *,
+                 noise_rms: float = 0.0,
                  seed: int = 0, input_unit: str = "V", output_unit: str = "V",
                  full_scale: float = math.inf):
         if not tf.is_stable():
@@ -68,19 +76,22 @@ class LTIInstrument(InstrumentBase):
         sec = Section(config, "instrument")
         sec.string("kind")
         fs = sec.number("sample_rate_hz", unit="Hz", gt=0)
-        num = sec.numbers("numerator")
-        den = sec.numbers("denominator")
         delay = sec.number("delay_s", 0.0, unit="s", ge=0)
+        if sec.has("modes") or not (sec.has("numerator") or sec.has("denominator")):
+            tf = _modal_from(sec, float(delay))
+        else:
+            num = sec.numbers("numerator")
+            den = sec.numbers("denominator")
+            try:
+                tf = TransferFunction(tuple(num), tuple(den), float(delay))
+            except ConfigError as exc:
+                raise ConfigError(f"instrument.{exc}") from None
         noise = sec.number("noise_rms", 0.0, ge=0)
         seed = sec.number("seed", 0, integer=True, ge=0)
         in_unit = sec.string("input_unit", "V")
         out_unit = sec.string("output_unit", "V")
         fsc = sec.number("full_scale", math.inf, gt=0)
         sec.finish()
-        try:
-            tf = TransferFunction(tuple(num), tuple(den), float(delay))
-        except ConfigError as exc:
-            raise ConfigError(f"instrument.{exc}") from None
         return cls(tf, fs, noise_rms=noise, seed=seed, input_unit=in_unit,
                    output_unit=out_unit, full_scale=fsc)
 
@@ -112,12 +123,46 @@ class LTIInstrument(InstrumentBase):
         return {
             "kind": self.kind,
             "sample_rate_hz": self.sample_rate_hz,
-            "numerator": list(self.tf.numerator),
-            "denominator": list(self.tf.denominator),
-            "delay_s": self.tf.delay_s,
+            **(self.tf.describe() if isinstance(self.tf, ModalSystem) else {
+                "numerator": list(self.tf.numerator),
+                "denominator": list(self.tf.denominator),
+                "delay_s": self.tf.delay_s}),
             "noise_rms": self.noise_rms,
             "seed": self.seed,
             "discretisation": "exact zero-order hold, fractional delay by modified z-transform",
             "channels": [c.as_dict() for c in self.channels],
             "outputs": [c.as_dict() for c in self.outputs],
         }
+
+
+def _modal_from(sec: Section, delay_s: float) -> ModalSystem:
+    """The modal form of ``[instrument]``: ``modes``, ``lags``, ``direct``."""
+    if sec.has("numerator") or sec.has("denominator"):
+        raise ConfigError("instrument.modes: give either modes (with lags, direct) or "
+                          "numerator and denominator, not both")
+    if not sec.has("modes"):
+        raise ConfigError("instrument.numerator is missing: give numerator and denominator, "
+                          "or modes")
+    raw = sec.raw("modes")
+    if not isinstance(raw, list) or not raw:
+        raise ConfigError(f"instrument.modes = {raw!r}: must be a list of tables "
+                          "{frequency_hz = ..., damping = ..., gain = ...}")
+    modes = []
+    for i, entry in enumerate(raw):
+        m = Section(entry, f"instrument.modes[{i}]")
+        modes.append(Mode(m.number("frequency_hz", unit="Hz", gt=0),
+                          m.number("damping", gt=0, lt=1),
+                          float(m.number("gain", 1.0)),
+                          float(m.number("velocity_gain", 0.0))))
+        m.finish()
+    raw_lags = sec.raw("lags", [])
+    if not isinstance(raw_lags, list):
+        raise ConfigError(f"instrument.lags = {raw_lags!r}: must be a list of tables "
+                          "{corner_hz = ..., gain = ...}")
+    lags = []
+    for i, entry in enumerate(raw_lags):
+        g = Section(entry, f"instrument.lags[{i}]")
+        lags.append((float(g.number("corner_hz", unit="Hz", gt=0)), float(g.number("gain"))))
+        g.finish()
+    direct = float(sec.number("direct", 0.0))
+    return ModalSystem(tuple(modes), tuple(lags), direct, delay_s)

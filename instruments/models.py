@@ -85,34 +85,176 @@ class TransferFunction:
         """Exact ZOH discretisation at ``sample_rate_hz``, delay included (see module doc)."""
         from .signal_np import tf2ss
 
-        t = 1.0 / sample_rate_hz
-        # Round the delay to whole samples when it is within 1e-9 of one, so that a delay
-        # given as 2/fs in decimal is not split into 1 sample + 0.99999999 T.
-        ratio = self.delay_s / t
-        if abs(ratio - round(ratio)) < 1e-9:
-            ratio = float(round(ratio))
-        d = int(np.floor(ratio))
-        tau = (ratio - d) * t
         a, b, c, dd = tf2ss(self.numerator, self.denominator)
         b = b[:, 0] if b.size else np.zeros(0)
         c = c[0] if c.size else np.zeros(0)
         d_ff = float(dd[0, 0]) if dd.size else 0.0
-        n = a.shape[0]
-        if n == 0:
-            phi = np.zeros((0, 0))
-            g0 = g1 = np.zeros(0)
-        elif tau == 0.0:
-            phi, g0 = _phi_gamma(a, b, t)
-            g1 = np.zeros(n)
-        else:
-            phi, _ = _phi_gamma(a, b, t)
-            phi_r, g0 = _phi_gamma(a, b, t - tau)
-            _, gam_tau = _phi_gamma(a, b, tau)
-            g1 = phi_r @ gam_tau
-        # The feedthrough sees u((kT) - delay): u[k-d] for tau == 0, else u[k-d-1].
-        d0, d1 = (d_ff, 0.0) if tau == 0.0 else (0.0, d_ff)
-        return DiscreteSS(phi=phi, g0=g0, g1=g1, c=np.asarray(c, float), d0=d0, d1=d1,
-                          delay_samples=d, sample_rate_hz=float(sample_rate_hz))
+        return zoh_state_space(a, b, c, d_ff, self.delay_s, sample_rate_hz)
+
+
+def zoh_state_space(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: float, delay_s: float,
+                    sample_rate_hz: float) -> "DiscreteSS":
+    """Exact ZOH discretisation of ``x' = A x + b u(t - delay_s)``, ``y = c x + d u(t - delay_s)``
+    (see the module docstring): the fractional part of the delay by the modified z-transform.
+    """
+    t = 1.0 / sample_rate_hz
+    # Round the delay to whole samples when it is within 1e-9 of one, so that a delay
+    # given as 2/fs in decimal is not split into 1 sample + 0.99999999 T.
+    ratio = delay_s / t
+    if abs(ratio - round(ratio)) < 1e-9:
+        ratio = float(round(ratio))
+    k = int(np.floor(ratio))
+    tau = (ratio - k) * t
+    n = a.shape[0]
+    if n == 0:
+        phi = np.zeros((0, 0))
+        g0 = g1 = np.zeros(0)
+    elif tau == 0.0:
+        phi, g0 = _phi_gamma(a, b, t)
+        g1 = np.zeros(n)
+    else:
+        phi, _ = _phi_gamma(a, b, t)
+        phi_r, g0 = _phi_gamma(a, b, t - tau)
+        _, gam_tau = _phi_gamma(a, b, tau)
+        g1 = phi_r @ gam_tau
+    # The feedthrough sees u((kT) - delay): u[k-d] for tau == 0, else u[k-d-1].
+    d0, d1 = (d, 0.0) if tau == 0.0 else (0.0, d)
+    return DiscreteSS(phi=phi, g0=g0, g1=g1, c=np.asarray(c, float), d0=d0, d1=d1,
+                      delay_samples=k, sample_rate_hz=float(sample_rate_hz))
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One lightly damped mode ``(gain wn^2 + velocity_gain wn s) / (s^2 + 2 zeta wn s + wn^2)``.
+
+    Parameters
+    ----------
+    frequency_hz : float
+        Undamped natural frequency ``wn / 2 pi``, Hz (> 0).
+    damping : float
+        Damping ratio ``zeta``, 0 < zeta < 1.
+    gain : float
+        Static gain of the mode (its residue's sign included), output unit per input unit.
+    velocity_gain : float
+        Gain of the mode's ``s`` term at ``wn`` (a residue with a phase; 0 for a plain
+        mode).
+    """
+
+    frequency_hz: float
+    damping: float
+    gain: float = 1.0
+    velocity_gain: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.frequency_hz > 0 and np.isfinite(self.frequency_hz)):
+            raise ConfigError(f"frequency_hz = {self.frequency_hz!r}: must be a number > 0 (Hz)")
+        if not (0 < self.damping < 1):
+            raise ConfigError(f"damping = {self.damping!r}: must be > 0 and < 1 (a stable, "
+                              "oscillating mode)")
+        for name in ("gain", "velocity_gain"):
+            if not np.isfinite(getattr(self, name)):
+                raise ConfigError(f"{name} = {getattr(self, name)!r}: must be a finite number")
+
+
+@dataclass(frozen=True)
+class ModalSystem:
+    """A sum of modes, first-order lags and a feedthrough: the form of a structure's FRF.
+
+    ``H(s) = (sum_modes + sum_k g_k w_k / (s + w_k) + direct) exp(-s delay_s)``. Simulated
+    from its block-diagonal state space, which stays well conditioned for many modes over
+    many decades (the coefficients of one polynomial of degree 12 over three decades span
+    60 orders of magnitude; the controller form of such a polynomial is not simulable).
+
+    Parameters
+    ----------
+    modes : tuple of Mode
+    lags : tuple of (corner_hz, gain)
+        Real poles at ``-2 pi corner_hz`` with static gain ``gain``.
+    direct : float
+        Feedthrough.
+    delay_s : float
+        Pure delay, s.
+    """
+
+    modes: tuple[Mode, ...] = ()
+    lags: tuple[tuple[float, float], ...] = ()
+    direct: float = 0.0
+    delay_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.modes and not self.lags and self.direct == 0.0:
+            raise ConfigError("modes: a modal system needs at least one mode, lag or a "
+                              "non-zero direct term")
+        for corner, gain in self.lags:
+            if not (corner > 0 and np.isfinite(corner)) or not np.isfinite(gain):
+                raise ConfigError(f"lags: corner_hz = {corner!r}, gain = {gain!r}: the corner "
+                                  "must be a number > 0 (Hz) and the gain finite")
+        if not (self.delay_s >= 0 and np.isfinite(self.delay_s)):
+            raise ConfigError(f"delay_s = {self.delay_s!r}: must be a number >= 0 (s)")
+
+    def state_space(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """``(A, b, c, d)``: one balanced 2x2 block per mode, one state per lag."""
+        n = 2 * len(self.modes) + len(self.lags)
+        a = np.zeros((n, n))
+        b = np.zeros(n)
+        c = np.zeros(n)
+        for i, m in enumerate(self.modes):
+            w = 2.0 * np.pi * m.frequency_hz
+            k = 2 * i
+            # x1' = w x2, x2' = -w x1 - 2 zeta w x2 + w u: x1 = w^2 u / den, x2 = w s u / den
+            a[k, k + 1] = w
+            a[k + 1, k] = -w
+            a[k + 1, k + 1] = -2.0 * m.damping * w
+            b[k + 1] = w
+            c[k] = m.gain
+            c[k + 1] = m.velocity_gain
+        for j, (corner, gain) in enumerate(self.lags):
+            w = 2.0 * np.pi * corner
+            k = 2 * len(self.modes) + j
+            a[k, k] = -w
+            b[k] = w
+            c[k] = gain
+        return a, b, c, float(self.direct)
+
+    def poles(self) -> np.ndarray:
+        return np.linalg.eigvals(self.state_space()[0])
+
+    def is_stable(self) -> bool:
+        return True   # every mode is damped and every lag's corner positive
+
+    def freqresp(self, frequency_hz) -> np.ndarray:
+        """Complex response of the continuous system at ``frequency_hz`` (array, Hz)."""
+        s = 2j * np.pi * np.asarray(frequency_hz, dtype=float)
+        h = np.full(s.shape, complex(self.direct))
+        for m in self.modes:
+            w = 2.0 * np.pi * m.frequency_hz
+            h += (m.gain * w * w + m.velocity_gain * w * s) / (s * s + 2 * m.damping * w * s
+                                                               + w * w)
+        for corner, gain in self.lags:
+            w = 2.0 * np.pi * corner
+            h += gain * w / (s + w)
+        return h * np.exp(-s * self.delay_s)
+
+    def discretise(self, sample_rate_hz: float) -> "DiscreteSS":
+        """Exact ZOH discretisation at ``sample_rate_hz``, delay included."""
+        a, b, c, d = self.state_space()
+        return zoh_state_space(a, b, c, d, self.delay_s, sample_rate_hz)
+
+    def transfer_function(self) -> TransferFunction:
+        """The same system as one ratio of polynomials (ill conditioned for many modes over
+        decades: for predictions of small systems)."""
+        from .signal_np import ss2tf
+
+        a, b, c, d = self.state_space()
+        num, den = ss2tf(a, b, c, d)
+        return TransferFunction(tuple(num[0]), tuple(den), self.delay_s)
+
+    def describe(self) -> dict:
+        return {"modes": [{"frequency_hz": m.frequency_hz, "damping": m.damping,
+                           "gain": m.gain, "velocity_gain": m.velocity_gain}
+                          for m in self.modes],
+                "lags": [{"corner_hz": c, "gain": g} for c, g in self.lags],
+                "direct": self.direct, "delay_s": self.delay_s}
 
 
 @dataclass(frozen=True, eq=False)

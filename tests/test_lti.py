@@ -329,3 +329,63 @@ def test_transfer_function_validates_directly():
     assert tf.numerator == (2.0,) and tf.denominator == (1.0, 3.0)
     with pytest.raises(ConfigError, match="instrument.denominator"):
         LTIInstrument(TransferFunction((1.0,), (1.0, -1.0)), 1000.0)
+
+
+# -- the modal form ------------------------------------------------------------------------
+
+MODAL = {"kind": "sim:lti", "sample_rate_hz": 20000.0,
+         "modes": [{"frequency_hz": 12.0, "damping": 0.003, "gain": 1.0},
+                   {"frequency_hz": 260.0, "damping": 0.01, "gain": -0.4,
+                    "velocity_gain": 0.1},
+                   {"frequency_hz": 3400.0, "damping": 0.03, "gain": 0.2}],
+         "lags": [{"corner_hz": 0.5, "gain": 0.3}], "direct": 0.01, "delay_s": 1.3e-4}
+
+
+def test_modal_form_simulates_its_state_space_exactly():
+    """The modal form against scipy: the same block-diagonal state space discretised by
+    ``cont2discrete`` (ZOH) and run by ``dlsim``, with the delay on a grid 10 times finer
+    (1.3e-4 s = 2.6 samples at 20 kHz: whole fine samples); and its frequency response
+    against the continuous formula within the ZOH's own error at low frequency."""
+    inst = open_instrument(MODAL)
+    a, b, c, d = inst.tf.state_space()
+    rng = np.random.default_rng(3)
+    u = rng.standard_normal(400)
+    y = np.concatenate([inst.run({"x": u[:150]}).data["y"], inst.run({"x": u[150:]}).data["y"]])
+    m = 10
+    ad, bd, cd, dd, _ = signal.cont2discrete((a, b[:, None], c[None, :], np.array([[d]])),
+                                             1 / (m * 20000.0), method="zoh")
+    fine = np.concatenate((np.zeros(26), np.repeat(u, m)))[:400 * m]
+    _, yf, _ = signal.dlsim((ad, bd, cd, dd, 1 / (m * 20000.0)), fine)
+    np.testing.assert_allclose(y, yf[::m, 0], rtol=0, atol=1e-9 * np.max(np.abs(y)))
+    # against the continuous formula: the hold lags half a sample, and its error beyond
+    # that grows as (f / fs)^2 (measured 1.6 (f / fs)^2 at 260 Hz, 6e-7 at 12 Hz)
+    f = np.array([1.0, 12.0, 100.0, 260.0])
+    ratio = inst.model.freqresp(f) / inst.tf.freqresp(f) * np.exp(1j * np.pi * f / 20000.0)
+    assert np.all(np.abs(ratio - 1) < 3 * (f / 20000.0) ** 2 + 1e-6)
+
+
+def test_modal_form_equals_its_polynomial_form():
+    """Same system as one ratio of polynomials (scipy's ss2tf): the two discretisations
+    agree to 1e-10 relative over the band."""
+    sys_m = open_instrument({k: v for k, v in MODAL.items() if k != "delay_s"})
+    a, b, c, d = sys_m.tf.state_space()
+    num, den = signal.ss2tf(a, b[:, None], c[None, :], np.array([[d]]))
+    sys_p = lti(num[0], den, 20000.0)
+    f = np.geomspace(0.2, 7000, 40)
+    np.testing.assert_allclose(sys_m.model.freqresp(f), sys_p.model.freqresp(f), rtol=1e-10)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"modes": []}, "instrument.modes = []: must be a list of tables"),
+    ({"modes": [{"frequency_hz": 10.0, "damping": 1.5}]},
+     "instrument.modes[0].damping = 1.5: must be a number > 0 and < 1"),
+    ({"modes": [{"frequency_hz": 10.0, "damping": 0.1, "q": 3}]},
+     "instrument.modes[0].q: unknown key"),
+    ({"numerator": [1.0]}, "give either modes (with lags, direct) or numerator"),
+    ({"lags": 3}, "instrument.lags = 3: must be a list of tables"),
+    ({"lags": [{"corner_hz": -1.0, "gain": 1.0}]}, "instrument.lags[0].corner_hz = -1.0"),
+])
+def test_modal_form_refuses_bad_keys(change, message):
+    with pytest.raises(ConfigError) as info:
+        open_instrument({**MODAL, **change})
+    assert message in str(info.value)
