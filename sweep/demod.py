@@ -20,10 +20,11 @@ uncertainty ``sigma sqrt(Ginv_aa + Ginv_bb)`` (≈ ``2 sigma / sqrt(N)``).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from .quantiles import chi2_quantile
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,7 +101,34 @@ class Demodulator:
         self.unit_u = np.sqrt(d[1:self.h + 1] + d[self.h + 1:])
         #: excitation phase advance over one block, rad
         self.step = omega * self.n
+        self._drift: np.ndarray | None = None
         self._orders = np.arange(1, self.h + 1)
+
+    def drift_leak(self) -> np.ndarray:
+        """What a slow drift through a block adds to its fundamental, per unit of its slope
+        and curvature: ``[Z(t), Z(t^2)]`` (local phase), the fit's fundamental of the
+        block's own time ``t`` (in blocks, centred: -1/2..1/2) and of ``t^2`` (less its
+        mean). A drift ``a0 + a1 t + a2 t^2`` through a block (a mode far below the
+        excitation frequency ringing, a lag decaying, a drifting offset) puts ``a1 Z(t) +
+        a2 Z(t^2)`` into it; the constant goes into the fit's DC."""
+        if self._drift is None:
+            t = (np.arange(self.n) - (self.n - 1) / 2.0) / self.n
+            polys = np.stack((t, t * t - np.mean(t * t)))
+            coef = polys @ self.basis.T @ self.ginv
+            self._drift = coef[:, 1] + 1j * coef[:, self.h + 1]
+        return self._drift
+
+    def dc_filter(self) -> np.ndarray:
+        """The fit's constant as one filter, shape (N,): ``data @ filter`` is a block's DC."""
+        return np.ascontiguousarray(self.basis.T @ self.ginv[:, 0])
+
+    def fundamental_filter(self) -> np.ndarray:
+        """The fit's fundamental as one linear filter, shape (N, 2): ``data @ filter`` gives
+        the local phasor's real and imaginary parts exactly as :meth:`block` does (the
+        rows of ``ginv`` that make the fundamental, applied to the basis), at two products
+        per sample instead of ``1 + 2H``."""
+        h = self.h
+        return np.ascontiguousarray(self.basis.T @ self.ginv[:, [1, h + 1]])
 
     @property
     def sin1(self) -> np.ndarray:
@@ -201,93 +229,6 @@ class PointEstimate:
         """Fundamental RMS over residual RMS, dB (inf for a noise-free channel)."""
         with np.errstate(divide="ignore", invalid="ignore"):
             return 20.0 * np.log10(np.abs(self.z[:, 0]) / np.sqrt(2.0) / self.sigma)
-
-
-def _gamma_p(a: float, x: float) -> float:
-    """Regularised lower incomplete gamma function P(a, x): the series below a + 1, the
-    continued fraction of Q = 1 - P above (Numerical Recipes, 3rd ed., section 6.2)."""
-    if x <= 0.0:
-        return 0.0
-    log_front = -x + a * math.log(x) - math.lgamma(a)
-    if x < a + 1.0:
-        term = total = 1.0 / a
-        n = a
-        while abs(term) > abs(total) * 1e-17:
-            n += 1.0
-            term *= x / n
-            total += term
-        return total * math.exp(log_front)
-    tiny = 1e-300
-    b = x + 1.0 - a
-    c, d = 1.0 / tiny, 1.0 / b
-    h = d
-    i = 0
-    while True:
-        i += 1
-        an = -i * (i - a)
-        b += 2.0
-        d = an * d + b
-        d = tiny if abs(d) < tiny else d
-        c = b + an / c
-        c = tiny if abs(c) < tiny else c
-        d = 1.0 / d
-        step = d * c
-        h *= step
-        if abs(step - 1.0) < 1e-16 or i > 10_000:
-            break
-    return 1.0 - math.exp(log_front) * h
-
-
-def chi2_quantile(p: float, dof: int) -> float:
-    """The ``p`` quantile of the chi-square distribution with ``dof`` degrees of freedom
-    (scipy's ``chi2.ppf``, without importing scipy: about 0.3 s a process). Newton's
-    method on P(dof/2, x/2) from the Wilson-Hilferty approximation, safeguarded by
-    bisection; relative accuracy about 1e-12 for p up to 0.999, the one this module
-    uses (tests/test_demod.py checks it against scipy; nearer 1, 1 - P loses digits)."""
-    if not (0.0 < p < 1.0) or dof < 1:
-        raise ValueError(f"chi2_quantile: p = {p!r} must be in (0, 1), dof = {dof!r} >= 1")
-    a = dof / 2.0
-    z = math.sqrt(2.0) * _erfinv(2.0 * p - 1.0)
-    k = 2.0 / (9.0 * dof)
-    x = max(dof * (1.0 - k + z * math.sqrt(k)) ** 3, 1e-3) / 2.0   # in units of P(a, .)
-    lo, hi = 0.0, math.inf
-    for _ in range(200):
-        f = _gamma_p(a, x) - p
-        if f > 0:
-            hi = x
-        else:
-            lo = x
-        dens = math.exp(-x + (a - 1.0) * math.log(x) - math.lgamma(a))
-        nxt = x - f / dens if dens > 0 else math.nan
-        if not (lo < nxt < hi) or not math.isfinite(nxt):
-            nxt = (lo + hi) / 2.0 if math.isfinite(hi) else 2.0 * x
-        if abs(nxt - x) <= 1e-15 * x:
-            x = nxt
-            break
-        x = nxt
-    return 2.0 * x
-
-
-def _erfinv(y: float) -> float:
-    """Inverse error function: M. Giles' approximation (2010) refined by two Newton
-    steps on math.erf (only the starting point of the chi-square Newton iteration)."""
-    w = -math.log((1.0 - y) * (1.0 + y))
-    if w < 5.0:
-        w -= 2.5
-        x = 2.81022636e-08
-        for c in (3.43273939e-07, -3.5233877e-06, -4.39150654e-06, 0.00021858087,
-                  -0.00125372503, -0.00417768164, 0.246640727, 1.50140941):
-            x = c + x * w
-    else:
-        w = math.sqrt(w) - 3.0
-        x = -0.000200214257
-        for c in (0.000100950558, 0.00134934322, -0.00367342844, 0.00573950773,
-                  -0.0076224613, 0.00943887047, 1.00167406, 2.83297682):
-            x = c + x * w
-    x *= y
-    for _ in range(2):
-        x -= (math.erf(x) - y) / (2.0 / math.sqrt(math.pi) * math.exp(-x * x))
-    return x
 
 
 _CHI2_CACHE: dict[int, float] = {}

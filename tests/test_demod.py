@@ -285,14 +285,14 @@ def test_single_block_has_no_scatter_and_no_excess():
 def test_chi2_quantile_equals_scipy(p):
     """The numpy/math chi-square quantile against scipy.stats.chi2.ppf, rel 1e-12."""
     from scipy.stats import chi2
-    from sinelab.sweep.demod import chi2_quantile
+    from sinelab.sweep.quantiles import chi2_quantile
 
     for dof in (1, 2, 3, 4, 5, 7, 10, 17, 40, 100, 399, 1000, 5000):
         assert chi2_quantile(p, dof) == pytest.approx(chi2.ppf(p, dof), rel=1e-12), dof
 
 
 def test_chi2_quantile_refuses_bad_arguments():
-    from sinelab.sweep.demod import chi2_quantile
+    from sinelab.sweep.quantiles import chi2_quantile
 
     with pytest.raises(ValueError, match="p = 1.5"):
         chi2_quantile(1.5, 3)
