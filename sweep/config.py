@@ -11,7 +11,7 @@ A config has these tables (every key is checked; unknown keys are errors)::
     [frequencies]  start_hz, stop_hz, points, spacing ("log"|"lin") | list_hz,
                    direction ("up"|"down"|"up-down")
     [settling]     mode ("adaptive"|"fixed"), periods (5), min_s (0), tolerance (1e-4),
-                   max_s (10)
+                   max_s (10), noise_floor_s (1)
     [integration]  periods (10), min_s (0), harmonics (4), blocks (10)
     [responses]    NAME = "a/b" or "-a/b"
 """
@@ -139,7 +139,8 @@ def config_from_table(table: Mapping[str, Any], *, source: str = "",
         periods=st.number("periods", 5.0, unit="periods", ge=0),
         min_s=st.number("min_s", 0.0, unit="s", ge=0),
         tolerance=st.number("tolerance", 1e-4, ge=1e-9, lt=1),
-        max_s=st.number("max_s", 10.0, unit="s", gt=0))
+        max_s=st.number("max_s", 10.0, unit="s", gt=0),
+        noise_floor_s=st.number("noise_floor_s", 1.0, unit="s", ge=0))
     st.finish()
 
     it = Section(top.raw("integration", {}), "integration")

@@ -50,6 +50,11 @@ class Settling:
         threshold of the steady-state check that flags unsettled points in both modes.
     max_s : float
         Longest adaptive settling per point, s.
+    noise_floor_s : float
+        Noise floor recorded with the excitation at zero before the run (at least 8 blocks
+        of the slowest point; see :mod:`sinelab.sweep.noise_floor`), s; 0 for none (the
+        check then knows no noise level and takes a white residual of its model of the
+        estimates for noise; the uncertainty comes from that residual alone).
     """
 
     mode: str = "adaptive"
@@ -57,6 +62,7 @@ class Settling:
     min_s: float = 0.0
     tolerance: float = 1e-4
     max_s: float = 10.0
+    noise_floor_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.mode not in ("adaptive", "fixed"):
@@ -70,6 +76,7 @@ class Settling:
             )
         if not (self.max_s > 0 and math.isfinite(self.max_s)):
             raise ConfigError(f"settling.max_s = {self.max_s!r}: must be a number > 0 (s)")
+        _nonneg("settling.noise_floor_s", self.noise_floor_s, "s")
 
 
 @dataclass(frozen=True)
@@ -174,6 +181,9 @@ class SweepPlan:
     #: ramps in before its up sweep and out after its down sweep only
     ramp_in: bool = True
     ramp_out: bool = True
+    #: samples of noise floor recorded before this sweep (the run's first; see
+    #: :func:`floor_samples`)
+    floor_samples: int = 0
 
     @property
     def frequency_hz(self) -> np.ndarray:
@@ -189,13 +199,14 @@ class SweepPlan:
 
     def estimate_s(self) -> tuple[float, float]:
         """Excitation (signal) time of the sweep, s: (shortest, longest) under adaptive
-        settling; both equal for fixed settling. Includes the ramps."""
-        ramp = 0.0
+        settling; both equal for fixed settling. Includes the ramps and the noise floor
+        recorded before it."""
+        ramp = self.floor_samples / self.sample_rate_hz
         if self.points:
             first, last = self.points[0], self.points[-1]
             # ramp-in in blocks of the first point, ramp-out in blocks of the last (as the
             # scheduler plays them: ramp_blocks_for(ramp, point) each)
-            ramp = (self.ramp_in * self.ramp_blocks * first.block_samples
+            ramp += (self.ramp_in * self.ramp_blocks * first.block_samples
                     + self.ramp_out * ramp_blocks_for(self.ramp, last) * last.block_samples
                     ) / self.sample_rate_hz
         lo = sum(self.point_time_s(p, "min") for p in self.points)
@@ -369,4 +380,25 @@ def make_plans(*, name: str, sample_rate_hz: float, excitation_channel: str,
             sample_rate_hz=float(sample_rate_hz), excitation_channel=excitation_channel,
             points=ordered, settling=settling, integration=integration, ramp=ramp,
             ramp_blocks=ramp_blocks, ramp_in=i == 0, ramp_out=i == len(directions) - 1))
+    n = floor_samples(plans)
+    if n:
+        plans[0] = dataclasses.replace(plans[0], floor_samples=n)
     return tuple(plans)
+
+
+#: the noise floor holds at least this many integrations (plus 8 blocks) of every point
+FLOOR_WINDOWS = 6
+
+
+def floor_samples(plans) -> int:
+    """Samples of noise floor a run records before its first sweep: the longest
+    ``settling.noise_floor_s`` of its plans, and at least :data:`FLOOR_WINDOWS`
+    integrations plus 8 blocks of every point (see :mod:`sinelab.sweep.noise_floor`); 0
+    when every plan sets ``noise_floor_s = 0``."""
+    seconds = max((p.settling.noise_floor_s for p in plans), default=0.0)
+    if seconds <= 0 or not plans:
+        return 0
+    fs = plans[0].sample_rate_hz
+    longest = max(((FLOOR_WINDOWS * q.integration_blocks + 8) * q.block_samples
+                   for p in plans for q in p.points), default=0)
+    return int(max(math.ceil(seconds * fs - 1e-9), longest))

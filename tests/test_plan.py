@@ -320,16 +320,19 @@ def test_estimate_s_equals_hand_computed_sum():
     # an up-down run ramps in before its up sweep (at 10 Hz) and out after its down
     # sweep (at 10 Hz again), nowhere in between
     assert (up.ramp_in, up.ramp_out, down.ramp_in, down.ramp_out) == (True, False, False, True)
-    for plan in (up, down):
+    # the noise floor before the run's first sweep: 6 integrations and 8 blocks of the
+    # slowest point, (6 * 10 + 8) * 100 samples = 6.8 s (more than noise_floor_s = 1 s)
+    assert (up.floor_samples, down.floor_samples) == (6800, 0)
+    for plan, floor_s in ((up, 6.8), (down, 0.0)):
         lo, hi = plan.estimate_s()
-        assert lo == pytest.approx(1.5 + 0.16 + 1.0, rel=1e-12), plan.name
+        assert lo == pytest.approx(1.5 + 0.16 + 1.0 + floor_s, rel=1e-12), plan.name
         assert hi == lo
     # a single sweep ramps in at its first point (10 Hz) and out at its last (100 Hz)
     (single,) = plans([10.0, 100.0], **kw)
-    assert single.estimate_s()[0] == pytest.approx(1.5 + 0.16 + 1.0 + 0.1, rel=1e-12)
-    # without ramps, just the points
+    assert single.estimate_s()[0] == pytest.approx(1.5 + 0.16 + 1.0 + 0.1 + 6.8, rel=1e-12)
+    # without ramps, the points and the floor
     (bare,) = plans([10.0, 100.0], **{**kw, "ramp": Ramp(periods=0)})
-    assert bare.estimate_s() == pytest.approx((1.66, 1.66), rel=1e-12)
+    assert bare.estimate_s() == pytest.approx((1.66 + 6.8, 1.66 + 6.8), rel=1e-12)
 
 
 def test_estimate_s_adaptive_range():
@@ -341,8 +344,9 @@ def test_estimate_s_adaptive_range():
     # 100-sample blocks: at least 5, at most floor(2.05 s / 0.1 s) = 20 settling blocks
     assert (p.settle_blocks_min, p.settle_blocks_max) == (5, 20)
     lo, hi = plan.estimate_s()
-    assert lo == pytest.approx((5 + 10) * 0.1, rel=1e-12)
-    assert hi == pytest.approx((20 + 10) * 0.1, rel=1e-12)
+    floor_s = (6 * 10 + 8) * 0.1   # the noise floor: 6 integrations and 8 blocks
+    assert lo == pytest.approx((5 + 10) * 0.1 + floor_s, rel=1e-12)
+    assert hi == pytest.approx((20 + 10) * 0.1 + floor_s, rel=1e-12)
 
 
 def test_plans_are_frozen():
