@@ -1,320 +1,680 @@
-"""Steady-state check: how much of a transient is left in a point's estimates.
+"""Steady-state check: how much of a transient is left in a point's integrated estimate.
 
 After a frequency step, a linear (or linearisable) loop's block estimates of a channel's
-fundamental approach their steady value as a sum of geometric sequences. A lightly damped
-mode contributes two of them: its free response ``exp((-sigma ± j omega_d) t)``
-demodulated at the excitation frequency ``omega`` rotates by ``(±omega_d - omega) T`` per
-block of length ``T`` and decays by ``exp(-sigma T)``. So the block-to-block differences
-``d_j = z_j - z_{j-1}`` follow a second-order linear recursion
-``d_j = a1 d_{j-1} + a2 d_{j-2}``; ``a1, a2`` are fitted per channel by least squares over
-the last differences (a two-pole Prony fit), and the sum of all future differences gives
-the steady value ``z_inf = z_last + ((a1 + a2) d_last + a2 d_prev) / (1 - a1 - a2)``.
-The transient left in the integrated mean is ``|mean - z_inf|``.
+fundamental approach their steady value as a sum of geometric sequences: a mode with
+pole ``p`` rings as ``exp(p t)``, and demodulated at the excitation frequency over blocks
+of length ``T`` it contributes ``c lambda^j`` with ``lambda = exp((p - j omega) T)``. Modes
+far from the excitation frequency leak into the estimate too, attenuated by the
+demodulator, still as geometric sequences. So the last ``W`` block estimates ``z_j`` are
+fitted, per channel, by
 
-This is what "successive estimates agree" has to mean for lightly damped systems:
-successive blocks can agree to 1e-4 while the estimate is still 1e-2 away from its steady
-value.
+    z_j = z_inf + sum_i c_i lambda_i^j + noise,
 
-Noise. The extrapolated value is a linear combination of the last estimates, so its noise
-is the noise of one block times the norm of the weights (large when the fitted recursion
-has a root near 1); the check allows ``K_NOISE`` standard deviations of that. The noise
-level is the smaller of the residual-based uncertainty of a block (which a transient
-ringing in the residual inflates) and the scatter the Prony fit leaves (which a transient
-of one or two modes does not).
+in two stages (Prony's method): the ``lambda_i`` from a linear recursion fitted to the
+differences ``z_j - z_{j-1}`` (``p`` = 0, 2, 4 or 6 poles, least squares, minimum norm),
+then ``z_inf`` and the ``c_i`` by linear least squares over the window. The transient left
+in the integrated mean (the last ``n_integration`` blocks) is ``T = mean_j sum_i c_i
+lambda_i^j``; its noise ``sigma_T`` follows from the least-squares weights and the noise of
+one block estimate. Poles on or outside the unit circle (a persistent oscillation of the
+estimates, as a nonlinear loop can show) are part of the steady state, not of ``T``.
 
-Several modes. The ringing of modes away from the excitation frequency is in the block
-residual too, so with three modes both noise levels can be inflated by the transient
-itself, and the two-pole fit misses part of it: a point could pass with a transient far
-above the tolerance. Two rules close that gap. Once ``CONFIRM_BLOCKS`` estimates exist, a
-recursion of ``ORDER_MAX`` poles over the last ``FIT_DIFFS_HIGH`` differences (three
-modes) must agree as well (`extrapolate_order`; a recursion that does not converge, a
-persistent oscillation of the estimates as a nonlinear loop can show, has no steady
-value and does not veto); a pass that needs the noise allowance (estimated transient
-above the tolerance) waits for that fit. And a pass whose residual matters (it carries
-the allowance, or its noise level is above the tolerance) waits until the block residual
-stops shrinking (`residual_decaying`): a residual that is still decaying is ringing, not
-noise. When no more blocks can come (``final``), the check judges with what it has.
+Noise from the floor, not from the residual. The noise of one block estimate comes from
+the run's noise floor at the point's frequency (:mod:`sinelab.sweep.noise_floor`), not
+from the block's residual: the residual also holds the ringing of modes away from the
+excitation, and a check that took it for noise allowed the ringing for itself (points
+passed 25x the tolerance off while a 35 Hz mode rang). A model whose residual over the
+window is significantly larger than the floor explains (chi-square, 99.9 %) has not found
+everything that moves the estimates: it is *inadequate*, and the check then takes the
+residual itself as the noise of ``T``'s estimate, which makes it wait rather than pass.
+
+The verdict. The lowest order whose model is adequate is used (order 0, a constant, when
+nothing but noise moves the estimates); when none is, the one that gives the smallest
+bound. A channel is settled when that bound, ``|T| + K_CONFIRM sigma_T``, is within
+``tolerance |mean| + KAPPA u_mean`` (``u_mean`` the floor's noise of the integrated mean:
+a transient below the point's own noise is covered by its uncertainty). So a point is
+settled only when its transient is *shown* to be small, not merely not shown to be large;
+where the estimates are too noisy or too slow to show it, the point keeps settling, and is
+unsettled when ``max_s`` is used up. This is what "successive estimates agree" has to mean
+for lightly damped systems: successive blocks can agree to 1e-4 while the estimate is
+still 1e-2 away from its steady value.
+
+Two more tests guard what a model cannot see: the integrated mean must not differ from the
+mean of the blocks before it (`_mean_moves`: where the noise hides a model's poles, the
+mean of the next window moves anyway), and no slow drift through the blocks may leak into
+them by more than the tolerance (`drifting`: a mode far below the excitation frequency
+ringing, or a lag decaying, is a slope through a short block that the fit turns partly
+into the fundamental, nearly the same in every block, so a model of the estimates absorbs
+it into the steady value; `drift_leaks` measures that leak in every block from how the
+blocks' constants move).
+
+The check runs after every block of a point, so it is compiled (numba): about 10-50 us a
+call, against 3 ms for the same in numpy.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
+from numba import njit
+
+from .quantiles import chi2_quantile
 
 #: relative level below which differences are floating-point round-off
 ROUNDOFF = 1e-11
-#: most differences used in the Prony fit
-FIT_DIFFS = 8
 #: blocks the check needs: 6 differences give the order-2 fit two spare equations
 MIN_BLOCKS = 7
-#: noise allowance, in standard deviations of one block estimate
-K_NOISE = 3.5
-#: recursions whose slowest root is at least this are treated as not converging
+#: the most recent block estimates the check fits
+WINDOW = 17
+#: the most recent block estimates in which a constant must explain everything (order 0)
+WINDOW0 = 33
+#: poles of the fitted models
+ORDERS = (0, 2, 4, 6)
+#: confirmation: the transient's bound is the estimate plus this many sigma
+K_CONFIRM = 3.0
+#: a transient below this many standard uncertainties of the integrated mean is noise
+KAPPA = 1.0
+#: recursions whose root is at least this are persistent, not decaying
 RHO_MAX = 0.9999
-#: highest recursion order of the confirming fit (three lightly damped modes)
-ORDER_MAX = 6
-#: most differences used by the confirming fit
-FIT_DIFFS_HIGH = 2 * ORDER_MAX + 4
-#: the most recent block estimates the check uses (besides the integration's)
-HISTORY = FIT_DIFFS_HIGH + 1
-#: block estimates from which the confirming fit has ``ORDER_MAX`` poles
-CONFIRM_BLOCKS = 2 * ORDER_MAX + 3
+#: a model is adequate when its residual is within this chi-square quantile of the noise
+P_ADEQUATE = 0.999
+#: the blocks the engine keeps per point for the check
+HISTORY = WINDOW0
+#: why a point is not settled, by the kernel's code (0: settled)
+REASONS = ("", "transient", "unexplained", "uncertain", "moving", "drift")
+
+_DRIFT = float(-np.log1p(-P_ADEQUATE))   # |b|^2 / var(b) of a significant slope
+#: lags of the whiteness test of a residual (a nonlinear loop's grown noise)
+WHITE_LAGS = 4
+_WHITE = float(chi2_quantile(P_ADEQUATE, 2 * WHITE_LAGS))
 
 
-def extrapolate(history: np.ndarray, u_residual: np.ndarray):
-    """Fit the two-pole recursion to every channel's differences and extrapolate.
+def _crit_table(n: int) -> np.ndarray:
+    """The P_ADEQUATE quantile of sum |r|^2 / u^2 over d complex residuals, d = 0..n."""
+    out = np.zeros(n + 1)
+    for d in range(1, n + 1):
+        out[d] = chi2_quantile(P_ADEQUATE, 2 * d) / 2.0
+    return out
+
+
+_CRIT = _crit_table(WINDOW0)
+
+
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """One model of one channel's window of block estimates."""
+
+    order: int
+    z_inf: complex
+    transient: complex      # T, the transient left in the integrated mean
+    gain: float             # sigma_T / u for the noise of one block estimate u
+    rss: float              # residual sum of squares over the window
+    dof: int                # complex degrees of freedom of the residual
+    residual: np.ndarray    # (W,) complex: estimates minus the fitted model
+    rho: float              # the largest decaying pole's magnitude (0 for order 0)
+
+
+@dataclass(frozen=True, eq=False)
+class Verdict:
+    """The check's verdict on a point.
+
+    Attributes
+    ----------
+    settled : bool
+    transient : float
+        Largest estimated relative transient left in the integrated mean over channels
+        (``|T| / |mean|``).
+    reason : str
+        ``""`` when settled; else why not: ``"transient"`` (a transient above the
+        threshold is estimated), ``"unexplained"`` (the estimates move more than a
+        transient model and the noise floor explain), ``"uncertain"`` (the transient
+        cannot be shown to be below the threshold through the noise), ``"moving"`` (the
+        integrated mean differs from the one before it) or ``"drift"`` (a slow drift
+        through the blocks leaks into them by more than the tolerance, see `drifting`).
+    residual : ndarray, complex, shape (W, C)
+        Every channel's estimates minus its chosen model's steady value and decaying
+        transient (noise, and any persistent oscillation).
+    dof : ndarray of int, shape (C,)
+        Complex degrees of freedom of each channel's residual.
+    orders : ndarray of int, shape (C,)
+        Poles of each channel's chosen model.
+    wait : int
+        Blocks worth playing before the next check (1 unless a decaying transient is
+        estimated far above the threshold: then half the blocks it needs to decay).
+    failing : int
+        The first channel found unsettled (0 when settled).
+    """
+
+    settled: bool
+    transient: float
+    reason: str
+    residual: np.ndarray
+    dof: np.ndarray
+    orders: np.ndarray
+    wait: int = 1
+    failing: int = 0
+
+
+# -- the compiled kernels -------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _pinv(a, rcond):  # pragma: no cover - compiled
+    """Minimum-norm pseudo-inverse of ``a`` and its rank (singular values above
+    ``rcond`` times the largest)."""
+    u, sv, vh = np.linalg.svd(a, full_matrices=False)
+    cut = rcond * sv[0] if sv.size else 0.0
+    k = sv.size
+    out = np.zeros((a.shape[1], a.shape[0]), dtype=np.complex128)
+    rank = 0
+    for i in range(k):
+        if sv[i] > cut:
+            rank += 1
+            for r in range(a.shape[1]):
+                vr = np.conj(vh[i, r]) / sv[i]
+                for c in range(a.shape[0]):
+                    out[r, c] += vr * np.conj(u[c, i])
+    return out, rank
+
+
+@njit(cache=True)
+def _fit(y, nb, order, out_resid, persist_scatters):  # pragma: no cover - compiled
+    """Fit ``order`` poles to the window ``y``; writes the residual into ``out_resid``,
+    with any persistent component added back when ``persist_scatters`` (a nonlinear
+    instrument's steady oscillation is scatter; a linear one's poles all decay, and one
+    the window cannot see decay is transient, not noise). Returns (ok, z_inf, T, gain,
+    rss, dof, rho)."""
+    w = y.shape[0]
+    nbw = min(nb, w)
+    mean = 0j
+    for j in range(w):
+        mean += y[j]
+    mean /= w
+    if order == 0:
+        rss = 0.0
+        for j in range(w):
+            out_resid[j] = y[j] - mean
+            rss += out_resid[j].real ** 2 + out_resid[j].imag ** 2
+        return True, mean, 0j, 0.0, rss, w - 1, 0.0
+    rows = w - order
+    if rows < order + 3:
+        return False, 0j, 0j, 0.0, 0.0, 0, 0.0
+    # stage 1: y_j - z = sum_i a_i (y_{j-i} - z) on the values with a constant
+    x = np.empty((rows, order + 1), dtype=np.complex128)
+    rhs = np.empty(rows, dtype=np.complex128)
+    for r in range(rows):
+        for i in range(order):
+            x[r, i] = y[order - 1 - i + r] - mean
+        x[r, order] = 1.0
+        rhs[r] = y[order + r] - mean
+    scale = np.empty(order + 1)
+    for i in range(order + 1):
+        acc = 0.0
+        for r in range(rows):
+            acc += x[r, i].real ** 2 + x[r, i].imag ** 2
+        if acc <= 0.0:
+            return False, 0j, 0j, 0.0, 0.0, 0, 0.0
+        scale[i] = math.sqrt(acc)
+        for r in range(rows):
+            x[r, i] /= scale[i]
+    pi1, _ = _pinv(x, 1e-10)
+    comp = np.zeros((order, order), dtype=np.complex128)
+    for i in range(order):
+        acc = 0j
+        for r in range(rows):
+            acc += pi1[i, r] * rhs[r]
+        comp[0, i] = acc / scale[i]
+    for i in range(1, order):
+        comp[i, i - 1] = 1.0
+    lam = np.linalg.eigvals(comp)
+    # stage 2: steady value and amplitudes, columns scaled to unit norm
+    xs = np.empty((w, order + 1), dtype=np.complex128)
+    cn = np.empty(order + 1)
+    rho = 0.0
+    for i in range(order + 1):
+        acc = 0.0
+        for j in range(w):
+            if i == 0:
+                v = 1.0 + 0j
+            else:
+                v = lam[i - 1] ** j
+                if not (math.isfinite(v.real) and math.isfinite(v.imag)):
+                    v = 0j
+            xs[j, i] = v
+            acc += v.real ** 2 + v.imag ** 2
+        cn[i] = math.sqrt(acc) if acc > 0 else 1.0
+        if i > 0:
+            a = abs(lam[i - 1])
+            if a < RHO_MAX and a > rho:
+                rho = a
+    xn = np.empty_like(xs)
+    for j in range(w):
+        for i in range(order + 1):
+            xn[j, i] = xs[j, i] / cn[i]
+    pi2, rank = _pinv(xn, 1e-12)
+    theta = np.zeros(order + 1, dtype=np.complex128)
+    for i in range(order + 1):
+        acc = 0j
+        for j in range(w):
+            acc += pi2[i, j] * y[j]
+        theta[i] = acc / cn[i]
+    g = np.zeros(order + 1, dtype=np.complex128)
+    for i in range(1, order + 1):
+        acc = 0j
+        for j in range(w - nbw, w):
+            acc += xs[j, i]
+        g[i] = acc / nbw
+    trans = 0j
+    for i in range(order + 1):
+        trans += g[i] * theta[i]
+    gain2 = 0.0
+    for j in range(w):
+        acc = 0j
+        for i in range(order + 1):
+            acc += g[i] / cn[i] * pi2[i, j]
+        gain2 += acc.real ** 2 + acc.imag ** 2
+    rss = 0.0
+    for j in range(w):
+        fitted = 0j
+        persist = 0j
+        for i in range(order + 1):
+            term = xs[j, i] * theta[i]
+            fitted += term
+            if i > 0 and abs(lam[i - 1]) >= RHO_MAX:
+                persist += term
+        r = y[j] - fitted
+        rss += r.real ** 2 + r.imag ** 2
+        out_resid[j] = r + persist if persist_scatters else r
+    return True, theta[0], trans, math.sqrt(gain2), rss, max(w - rank, 1), rho
+
+
+@njit(cache=True)
+def _drifts(y, noise2):  # pragma: no cover - compiled
+    """Whether the least-squares slope of ``y`` is significant (99.9 %) for estimates of
+    noise variance ``noise2`` (``|b|^2 / var(b)`` is exponential)."""
+    w = y.shape[0]
+    if w < 3:
+        return False
+    c = (w - 1) / 2.0
+    mean = 0j
+    for j in range(w):
+        mean += y[j]
+    mean /= w
+    b = 0j
+    stt = 0.0
+    for j in range(w):
+        t = j - c
+        b += t * (y[j] - mean)
+        stt += t * t
+    b /= stt
+    if noise2 <= 0.0:
+        return b.real != 0.0 or b.imag != 0.0
+    return (b.real ** 2 + b.imag ** 2) * stt / noise2 > _DRIFT
+
+
+@njit(cache=True)
+def _white(r):  # pragma: no cover - compiled
+    """Ljung-Box: whether the complex residual ``r`` is white over lags 1..WHITE_LAGS
+    (99.9 %, chi-square with 2 WHITE_LAGS degrees of freedom)."""
+    w = r.shape[0]
+    if w < 2 * WHITE_LAGS + 2:
+        return False
+    mean = 0j
+    for j in range(w):
+        mean += r[j]
+    mean /= w
+    c0 = 0.0
+    for j in range(w):
+        d = r[j] - mean
+        c0 += d.real ** 2 + d.imag ** 2
+    if c0 <= 0.0:
+        return True
+    q = 0.0
+    for k in range(1, WHITE_LAGS + 1):
+        ck = 0j
+        for j in range(k, w):
+            ck += (r[j] - mean) * np.conj(r[j - k] - mean)
+        q += (ck.real ** 2 + ck.imag ** 2) / (c0 * c0) / (w - k)
+    return w * (w + 2) * q <= _WHITE
+
+
+@njit(cache=True)
+def _choose(y, nb, floor2, w0, w, crit, tol_abs, grow, linear,
+            resid_out):  # pragma: no cover - compiled
+    """The model of one channel's estimates ``y`` (see `check`): over the longest window
+    first, the lowest adequate order (residual within the noise, no drift); when none is,
+    the one with the smallest bound. A shorter window is tried only when what the longest
+    leaves unexplained lies before it (an early, fast transient that more poles would
+    need): where it reaches into the short window too, a short window's model that calls
+    itself adequate has only traded a slow component for its steady value (unless that
+    part is below a tenth of the tolerance ``tol_abs`` a block). Writes the
+    chosen residual's last ``w`` rows into ``resid_out``. With ``grow`` (a nonlinear
+    instrument's noise may exceed its floor under the excitation), a model whose residual
+    is above the floor but white and without drift is adequate at that residual's noise.
+    Returns (bound, T, adequate, order, dof, rho, noise variance used)."""
+    best_bound = np.inf
+    best_t = 0j
+    best_order = -1
+    best_dof = 1
+    best_rho = 0.0
+    best_noise2 = floor2
+    tmp = np.empty(w0, dtype=np.complex128)
+    nwin = 2 if w < w0 else 1
+    for iw in range(nwin):
+        ww = w0 if iw == 0 else w
+        yw = y[y.shape[0] - ww:]
+        least_rss = np.inf
+        tail_rss = 0.0
+        tail_dof = 1.0
+        for p in (0, 2, 4, 6):
+            if p == 0 and iw > 0:
+                continue
+            ok, z_inf, trans, gain, rss, dof, rho = _fit(yw, nb, p, tmp, not linear)
+            if not ok:
+                continue
+            res = tmp[:ww]
+            noise2 = floor2
+            adequate = rss <= crit[min(dof, crit.size - 1)] * floor2 and not _drifts(res, floor2)
+            if not adequate and grow and _white(res) and not _drifts(res, rss / dof):
+                adequate, noise2 = True, rss / dof
+            if adequate:
+                bound = abs(trans) + K_CONFIRM * math.sqrt(noise2) * gain
+            elif p == 0:
+                bound = np.inf
+            else:
+                var = rss / dof
+                u_mis = math.sqrt(max(var - floor2, 0.0))
+                bound = abs(trans) + K_CONFIRM * (math.sqrt(max(var, floor2)) * gain + u_mis)
+            if adequate or bound < best_bound or best_order < 0:
+                best_bound, best_t, best_order, best_rho = bound, trans, p, rho
+                best_dof = max(1, int(round(dof * w / ww)))
+                best_noise2 = noise2
+                for j in range(w):
+                    resid_out[j] = res[ww - w + j]
+            if adequate:
+                return best_bound, best_t, True, best_order, best_dof, best_rho, best_noise2
+            if iw == 0 and rss < least_rss:
+                least_rss = rss
+                tail_rss = 0.0
+                for j in range(ww - w, ww):
+                    tail_rss += res[j].real ** 2 + res[j].imag ** 2
+                tail_dof = dof * w / ww
+        if iw == 0 and nwin == 2:
+            td = max(1, int(round(tail_dof)))
+            if tail_rss > crit[min(td, crit.size - 1)] * floor2 + td * (0.1 * tol_abs) ** 2:
+                break     # the unexplained part reaches into the short window
+    return best_bound, best_t, False, best_order, best_dof, best_rho, best_noise2
+
+
+@njit(cache=True)
+def _mean_moves(history, nb, um, tol):  # pragma: no cover - compiled
+    """Channels whose integrated mean differs from the mean of the blocks before it by
+    more than K_CONFIRM sigma and twice the tolerance (needs 3 blocks before it)."""
+    m, c = history.shape
+    k = min(nb, m - nb)
+    out = np.zeros(c, dtype=np.bool_)
+    if k < 3:
+        return out
+    for ch in range(c):
+        now = 0j
+        for j in range(m - nb, m):
+            now += history[j, ch]
+        now /= nb
+        before = 0j
+        for j in range(m - nb - k, m - nb):
+            before += history[j, ch]
+        before /= k
+        sigma = um[ch] * math.sqrt(1.0 + nb / k)
+        scale = abs(now)
+        out[ch] = abs(now - before) > (K_CONFIRM * sigma + 2.0 * tol * scale
+                                       + ROUNDOFF * scale)
+    return out
+
+
+@njit(cache=True)
+def _drifting(leak, nb, leak_var, growth, scale, tol):  # pragma: no cover - compiled
+    """See `drifting`; ``growth`` per channel the factor by which the check found the
+    noise grown over the floor's (1 for a linear instrument)."""
+    m, c = leak.shape
+    out = np.zeros(c, dtype=np.bool_)
+    n = min(nb, m)
+    for ch in range(c):
+        d = 0j
+        for j in range(m - n, m):
+            d += leak[j, ch]
+        d /= n
+        ref = leak_var[ch] * growth[ch] if math.isfinite(leak_var[ch]) else 0.0
+        sigma = math.sqrt(ref)
+        out[ch] = abs(d) > tol * scale[ch] + K_CONFIRM * sigma + ROUNDOFF * scale[ch]
+    return out
+
+
+@njit(cache=True)
+def _check(history, nb, u, um, tol, crit, first, full, leak, leak_var,
+           grow, linear):  # pragma: no cover - compiled
+    """The check over every channel, starting with channel ``first``; unless ``full``,
+    it stops at the first channel that fails. Returns (settled, transient, reason code,
+    residual (W, C), dof (C,), orders (C,), failing channel, wait)."""
+    m, c = history.shape
+    w = min(m, WINDOW)
+    w0 = min(m, WINDOW0)
+    nbw = min(nb, w)
+    resid = np.zeros((w, c), dtype=np.complex128)
+    dofs = np.ones(c, dtype=np.int64)
+    orders = np.zeros(c, dtype=np.int64)
+    scale = np.empty(c)
+    for ch in range(c):
+        acc = 0j
+        for j in range(m - nb, m):
+            acc += history[j, ch]
+        scale[ch] = abs(acc / nb)
+    ok = True
+    worst = 0.0
+    reason = 0
+    failing = -1
+    wait = 1
+    col = np.empty(w, dtype=np.complex128)
+    done = np.full(c, -1, dtype=np.int64)     # a channel judged already (an alias)
+    um_eff = um.copy()
+    growth = np.ones(c)
+    for k in range(c):
+        ch = (first + k) % c
+        for o in range(c):
+            if done[o] >= 0 and u[o] == u[ch] and np.array_equal(history[:, o],
+                                                                   history[:, ch]):
+                done[ch] = o
+                break
+        if done[ch] >= 0:            # the same estimates as a channel judged: its verdict
+            o = done[ch]
+            resid[:, ch] = resid[:, o]
+            dofs[ch] = dofs[o]
+            orders[ch] = orders[o]
+            um_eff[ch] = um_eff[o]
+            growth[ch] = growth[o]
+            continue
+        done[ch] = ch
+        floor2 = u[ch] ** 2 + (ROUNDOFF * scale[ch]) ** 2
+        bound, trans, adequate, order, d, rho, noise2 = _choose(
+            history[:, ch].copy(), nbw, floor2, w0, w, crit, tol * scale[ch], grow, linear,
+            col)
+        # the integrated mean's noise, grown with the block's where the residual says so
+        um_ch = um[ch] * math.sqrt(noise2 / floor2) if um[ch] > 0 else \
+            math.sqrt(max(noise2 - floor2, 0.0) / nb)
+        um_eff[ch] = um_ch
+        growth[ch] = noise2 / floor2 if floor2 > 0 else 1.0
+        threshold = tol * scale[ch] + KAPPA * um_ch + ROUNDOFF * scale[ch]
+        resid[:, ch] = col
+        dofs[ch] = d
+        orders[ch] = order
+        at = abs(trans)
+        rel = at / scale[ch] if scale[ch] > 0 else (0.0 if at == 0 else np.inf)
+        worst = max(worst, rel)
+        if bound > threshold:
+            if ok:
+                failing = ch
+                if at > threshold and 0.0 < rho < 1.0:
+                    # a decaying transient far above the threshold: half the blocks it
+                    # needs to decay to it
+                    wait = max(1, int(0.5 * math.log(threshold / at) / math.log(rho)))
+            ok = False
+            if reason == 0 or reason == 3:
+                reason = 1 if at > threshold else (2 if not adequate else 3)
+            if not full:
+                break
+    if ok:
+        moved = _mean_moves(history, nb, um_eff, tol)
+        for ch in range(c):
+            if moved[ch]:
+                ok, reason, failing = False, 4, ch
+                break
+    if ok and leak.shape[0] > 0:
+        drifts = _drifting(leak, nb, leak_var, growth, scale, tol)
+        for ch in range(c):
+            if drifts[ch]:
+                ok, reason, failing = False, 5, ch
+                break
+    return ok, worst, reason, resid, dofs, orders, failing, wait
+
+
+# -- Python entry points --------------------------------------------------------------------
+
+
+def fit(y: np.ndarray, n_integration: int, order: int) -> Fit | None:
+    """Fit ``order`` poles to the window ``y`` (W,) and estimate the transient left in the
+    mean of its last ``n_integration`` values; None when the window is too short."""
+    y = np.ascontiguousarray(y, dtype=np.complex128)
+    r = np.empty(y.shape[0], dtype=np.complex128)
+    ok, z_inf, trans, gain, rss, dof, rho = _fit(y, int(n_integration), int(order), r, True)
+    if not ok:
+        return None
+    return Fit(int(order), complex(z_inf), complex(trans), float(gain), float(rss),
+               int(dof), r, float(rho))
+
+
+def drift_leaks(dc: np.ndarray, leak: np.ndarray, phases: np.ndarray) -> np.ndarray:
+    """Each block's estimate of what a slow drift put into its fundamental, from the
+    blocks' constants: a drift moves the DC from block to block, and its slope ``a1`` and
+    curvature ``a2`` there (central differences of the DC sequence, one-sided at its ends)
+    leak as ``a1 Z(t) + a2 Z(t^2)`` (:meth:`~sinelab.sweep.demod.Demodulator.drift_leak`).
+    Distortion above the fitted harmonics, periodic in the excitation, leaves the DC of
+    every block the same, and so is not taken for a drift.
 
     Parameters
     ----------
-    history : ndarray, complex, shape (m, C)
-        Successive block estimates of each channel's fundamental, oldest first, ``m >= 4``.
-    u_residual : ndarray, shape (C,)
-        Standard uncertainty of one block estimate from the residual noise.
+    dc : ndarray, shape (m, C)
+        Successive blocks' fitted constants.
+    leak : ndarray, complex, shape (2,)
+        ``[Z(t), Z(t^2)]`` of the point's blocks.
+    phases : ndarray, shape (m,)
+        Each block's excitation phase at its first sample, rad (the leak is rotated as
+        the block's phasor is).
 
     Returns
     -------
-    z_inf : ndarray, complex, shape (C,)
-        Extrapolated steady value (``nan`` where the recursion does not converge).
-    u_block : ndarray, shape (C,)
-        Noise standard uncertainty of one block estimate used for the allowance.
-    weights : ndarray, complex, shape (3, C)
-        ``z_inf`` as a combination of the last three estimates (last first), which the
-        noise allowance of the check needs.
+    ndarray, complex, shape (m, C)
     """
-    d = np.diff(history, axis=0)[-FIT_DIFFS:]
-    y, p1, p2 = d[2:], d[1:-1], d[:-2]
-    g11 = np.sum(np.abs(p1) ** 2, axis=0)
-    g22 = np.sum(np.abs(p2) ** 2, axis=0)
-    g12 = np.sum(np.conj(p1) * p2, axis=0)
-    b1 = np.sum(np.conj(p1) * y, axis=0)
-    b2 = np.sum(np.conj(p2) * y, axis=0)
-    det = g11 * g22 - np.abs(g12) ** 2
-    good = det > 1e-12 * g11 * g22
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a1 = np.where(good, (g22 * b1 - g12 * b2) / det, np.where(g11 > 0, b1 / g11, 0.0))
-        a2 = np.where(good, (g11 * b2 - np.conj(g12) * b1) / det, 0.0)
-    a1 = np.nan_to_num(a1)
-    a2 = np.nan_to_num(a2)
-    # roots of lambda^2 - a1 lambda - a2: the recursion's poles
-    disc = np.sqrt(a1 * a1 + 4.0 * a2 + 0j)
-    radius = np.maximum(np.abs((a1 + disc) / 2), np.abs((a1 - disc) / 2))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        future = ((a1 + a2) * d[-1] + a2 * d[-2]) / (1.0 - a1 - a2)
-    z_inf = np.where(radius < RHO_MAX, history[-1] + future, np.nan)
-    u_res = np.nan_to_num(np.asarray(u_residual, dtype=float), nan=np.inf)
-    spare = y.shape[0] - 2
-    if spare >= 1:
-        # with d_j = eps_j - eps_{j-1} (noise eps of one block, E|eps|^2 = u^2), the fit
-        # residual is e_j = eps_j - (1 + a1) eps_{j-1} + (a1 - a2) eps_{j-2} + a2 eps_{j-3}
-        e = y - a1 * p1 - a2 * p2
-        gain = 1.0 + np.abs(1.0 + a1) ** 2 + np.abs(a1 - a2) ** 2 + np.abs(a2) ** 2
-        u_prony = np.sqrt(np.sum(np.abs(e) ** 2, axis=0) / spare / gain)
-        u_block = np.minimum(u_res, u_prony)
-    else:
-        u_block = u_res
-    u_block = np.where(np.isfinite(u_block), u_block, 0.0)
-    # a recursion fitted to pure noise may not converge: when the last differences are
-    # all within the residual noise, there is no transient to extrapolate, and the fit's
-    # scatter is no noise estimate either
-    noisy = np.isnan(z_inf) & (np.max(np.abs(d[-3:]), axis=0)
-                               <= K_NOISE * np.sqrt(2.0) * np.nan_to_num(u_res, posinf=0.0))
-    u_block = np.where(noisy, np.nan_to_num(u_res, posinf=0.0), u_block)
-    # differences at round-off level carry no transient either
-    quiet = np.max(np.abs(d), axis=0) <= ROUNDOFF * np.abs(history[-1])
-    z_inf = np.where(noisy, history[-1], z_inf)
-    z_inf = np.where(quiet, history[-1], z_inf)
-    # z_inf = z0 (1 + (a1 + a2)/D) - z1 a1/D - z2 a2/D with D = 1 - a1 - a2, z0 the last
-    with np.errstate(divide="ignore", invalid="ignore"):
-        den = 1.0 - a1 - a2
-        weights = np.stack((1.0 + (a1 + a2) / den, -a1 / den, -a2 / den))
-    plain = quiet | (np.isnan(weights).any(axis=0)) | np.isclose(z_inf, history[-1], rtol=0,
-                                                                    atol=0)
-    weights = np.where(plain, np.array([1.0, 0.0, 0.0])[:, None], weights)
-    return z_inf, u_block, weights
+    d = np.asarray(dc, dtype=float)
+    m = d.shape[0]
+    if m < 3:
+        return np.zeros(d.shape, dtype=complex)
+    a1 = np.empty_like(d)
+    a2 = np.empty_like(d)
+    a1[1:-1] = (d[2:] - d[:-2]) / 2.0
+    a2[1:-1] = (d[2:] - 2.0 * d[1:-1] + d[:-2]) / 2.0
+    a1[0] = (-3.0 * d[0] + 4.0 * d[1] - d[2]) / 2.0
+    a2[0] = (d[0] - 2.0 * d[1] + d[2]) / 2.0
+    a1[-1] = (3.0 * d[-1] - 4.0 * d[-2] + d[-3]) / 2.0
+    a2[-1] = (d[-1] - 2.0 * d[-2] + d[-3]) / 2.0
+    rot = np.exp(-1j * np.asarray(phases, dtype=float))[:, None]
+    return (a1 * leak[0] + a2 * leak[1]) * rot
 
 
-def check(history: np.ndarray, n_integration: int, u_residual: np.ndarray,
-          tolerance: float, final: bool = True, residual_rms: np.ndarray | None = None,
-          dof: int = 0) -> tuple[bool, float]:
+def drifting(leak: np.ndarray, n_integration: int, leak_var: np.ndarray,
+             scale: np.ndarray, tolerance: float,
+             growth: np.ndarray | None = None) -> np.ndarray:
+    """Whether a slow drift through the blocks puts more than the tolerance into each
+    channel's integrated estimate.
+
+    ``leak`` is `drift_leaks`: per block, the part of the block's fundamental that a slow
+    drift through it put there (a mode far below the excitation frequency ringing, a lag
+    decaying, a drifting offset). It changes little from block to block, so a model of
+    the estimates takes it for part of the steady value. Its mean over the integrated
+    blocks is in the integrated estimate: a channel drifts when that exceeds the
+    tolerance plus ``K_CONFIRM`` times its noise (the floor's, through the same
+    estimate).
+
+    Parameters
+    ----------
+    leak : ndarray, complex, shape (m, C)
+    n_integration : int
+    leak_var : ndarray, shape (C,)
+        The floor's mean square of the leak's mean over an integration (noise alone; 0
+        where silent).
+    scale : ndarray, shape (C,)
+        ``|mean|`` of each channel's fundamental.
+    tolerance : float
+    growth : ndarray, shape (C,), optional
+        How much the noise has grown over the floor's (a nonlinear loop; default 1).
+    """
+    leak = np.ascontiguousarray(leak, dtype=np.complex128)
+    g = np.ones(leak.shape[1]) if growth is None else np.asarray(growth, dtype=float)
+    return _drifting(leak, int(n_integration), np.asarray(leak_var, dtype=float), g,
+                     np.asarray(scale, dtype=float), float(tolerance))
+
+
+def check(history: np.ndarray, n_integration: int, u_block: np.ndarray,
+          tolerance: float, leak: np.ndarray | None = None,
+          leak_var: np.ndarray | None = None, u_mean: np.ndarray | None = None, *,
+          first: int = 0, full: bool = True, noise_grows: bool = False,
+          linear: bool = False) -> Verdict:
     """The steady-state check of a point.
 
     Parameters
     ----------
     history : ndarray, complex, shape (m, C)
-        Every block estimate of the point (settling, then the ``n_integration`` integrated
-        blocks last), ``m >= MIN_BLOCKS``.
+        The point's block estimates of each channel's fundamental, oldest first, the
+        ``n_integration`` integrated blocks last, ``m >= MIN_BLOCKS``.
     n_integration : int
         How many of the last blocks form the integrated estimate.
-    u_residual : ndarray, shape (C,)
-        Residual-noise standard uncertainty of one block estimate, per channel.
+    u_block : ndarray, shape (C,)
+        Noise standard uncertainty of one block estimate per channel (the floor's).
     tolerance : float
-        Relative transient error allowed.
-    final : bool
-        No more blocks can come (fixed settling, or the longest settling used up): judge
-        with the blocks there are instead of waiting for the confirming fit.
-    residual_rms : ndarray, shape (m, C), optional
-        Residual RMS of each block (channel units, oldest first), for `residual_decaying`.
-    dof : int
-        Residual degrees of freedom of one block.
-
-    Returns
-    -------
-    settled : bool
-        Every channel's estimated transient in the integrated mean is within
-        ``tolerance * |mean|`` plus the noise allowance.
-    transient : float
-        Largest estimated relative transient over channels (``inf`` when not converging).
+        Relative transient allowed.
+    leak, leak_var : ndarray, optional
+        Each block's drift leak (m, C, `drift_leaks`) and the floor's mean square of its
+        mean over an integration (C,), for :func:`drifting`.
+    u_mean : ndarray, shape (C,), optional
+        Noise standard uncertainty of the integrated mean (default ``u_block / sqrt(n)``;
+        the floor's is smaller where coloured noise cancels between blocks).
+    first : int
+        The channel to check first (the one that failed last time: a check that fails
+        stops there unless ``full``).
+    full : bool
+        Judge every channel even after one fails (for the verdict that is stored).
+    noise_grows : bool
+        The instrument may be nonlinear, so that its noise under the excitation exceeds
+        its floor: a residual above the floor that is white and does not drift is then
+        taken for noise (its level the block's noise), not for a transient.
+    linear : bool
+        The instrument is LTI: every pole decays, so a fitted component that does not
+        decay within the window is transient, not the steady scatter a nonlinear loop's
+        oscillation is (it is not returned in the residual).
     """
-    z_inf, u_block, weights = extrapolate(history, u_residual)
-    left, scale, allow = _verdict(history, n_integration, z_inf, u_block, weights)
-    ok = left <= tolerance * scale + allow
-    floor = tolerance * scale + ROUNDOFF * scale
-    waiting = np.all(ok) and not final and residual_rms is not None
-    if waiting:
-        # a residual still shrinking is ringing, not noise: it must not carry the
-        # allowance, nor be so large that it could hide a transient the fits miss
-        u_res = np.nan_to_num(np.asarray(u_residual, dtype=float), nan=0.0, posinf=0.0)
-        large = K_NOISE * u_res > floor
-        shrinking = residual_decaying(residual_rms, dof)
-        if np.any(large & shrinking):   # not settled, whatever the fits below say
-            ok &= ~(large & shrinking)
-            waiting = False
-    k = history.shape[0] - 1
-    # the most poles (even) the last differences support with two spare equations
-    order = min(ORDER_MAX, (min(k, FIT_DIFFS_HIGH) - 2) // 4 * 2)
-    if np.all(ok) and order >= 4 and (order == ORDER_MAX or final):
-        # enough blocks for the higher-order fit: it must agree (several modes)
-        zi, ub, wt = extrapolate_order(history, u_residual, order, min(k, FIT_DIFFS_HIGH))
-        left_h, _, allow_h = _verdict(history, n_integration, zi, ub, wt)
-        # a recursion that does not converge (a persistent oscillation of the estimates,
-        # as a nonlinear loop can show) has no steady value to compare: no veto
-        fitted = np.isfinite(left_h)
-        ok &= ~fitted | (left_h <= tolerance * scale + allow_h)
-        left = np.where(fitted, np.maximum(left, left_h), left)
-    noise_pass = ok & (left > floor)
-    if np.all(ok) and not final:
-        if order < ORDER_MAX:
-            ok &= ~noise_pass   # a pass on the noise allowance waits for the higher order
-        if waiting:
-            ok &= ~(noise_pass & shrinking)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rel = np.where(scale > 0, left / scale, np.where(left > allow, np.inf, 0.0))
-    return bool(np.all(ok)), float(np.max(rel)) if rel.size else 0.0
-
-
-def extrapolate_order(history: np.ndarray, u_residual: np.ndarray, order: int,
-                      n_diffs: int):
-    """`extrapolate` with a recursion of `order` poles over the last `n_diffs` differences.
-
-    ``d_j = a_1 d_{j-1} + ... + a_p d_{j-p}`` is fitted per channel by least squares
-    (the minimum-norm solution when there are fewer modes than poles); with ``A`` its
-    companion matrix and ``s`` the last p differences, the future differences sum to
-    ``a (I - A)^-1 s``.
-
-    Parameters
-    ----------
-    history : ndarray, complex, shape (m, C)
-        Block estimates, oldest first, ``m > n_diffs >= 2 * order + 1``.
-    u_residual : ndarray, shape (C,)
-        Standard uncertainty of one block estimate from the residual noise.
-    order : int
-        Poles of the recursion.
-    n_diffs : int
-        How many of the last differences the fit uses.
-
-    Returns
-    -------
-    z_inf, u_block : as `extrapolate`
-    weights : ndarray, complex, shape (order + 1, C)
-        ``z_inf`` as a combination of the last ``order + 1`` estimates (last first).
-    """
-    d = np.diff(history, axis=0)[-n_diffs:]            # (k, C)
-    k, c = d.shape
-    p = order
-    rows = k - p
-    y = d[p:].T                                         # (C, rows)
-    x = np.stack([d[p - 1 - i:k - 1 - i] for i in range(p)], axis=-1)  # (rows, C, p)
-    x = x.transpose(1, 0, 2)                            # (C, rows, p)
-    scale = np.sqrt(np.sum(np.abs(x) ** 2, axis=1, keepdims=True))  # column scaling
-    scale = np.where(scale > 0, scale, 1.0)
-    a = np.einsum("cpr,cr->cp", np.linalg.pinv(x / scale, rcond=1e-10), y) / scale[:, 0, :]
-    comp = np.zeros((c, p, p), dtype=complex)
-    comp[:, 0, :] = a
-    if p > 1:
-        comp[:, np.arange(1, p), np.arange(p - 1)] = 1.0
-    radius = np.max(np.abs(np.linalg.eigvals(comp)), axis=1)
-    eye = np.eye(p)[None]
-    last = d[::-1][:p].T                                # (C, p): d_-1, d_-2, ...
-    with np.errstate(all="ignore"):
-        # z_inf = z_-1 + e1' A (I - A)^-1 s, s the last p differences
-        cvec = np.linalg.solve(np.swapaxes(eye - comp, 1, 2), a[..., None])[..., 0]
-    future = np.sum(cvec * last, axis=1)
-    ok = (radius < RHO_MAX) & np.all(np.isfinite(cvec), axis=1)
-    u_res0 = np.nan_to_num(np.asarray(u_residual, dtype=float), nan=0.0, posinf=0.0)
-    # as in `extrapolate`: a recursion fitted to differences within the residual noise,
-    # or at round-off level, carries no transient
-    plain = ~ok & (np.max(np.abs(d[-3:]), axis=0) <= K_NOISE * np.sqrt(2.0) * u_res0)
-    plain |= np.max(np.abs(d), axis=0) <= ROUNDOFF * np.abs(history[-1])
-    ok &= ~plain
-    z_inf = np.where(ok, history[-1] + future, np.where(plain, history[-1], np.nan))
-    weights = np.zeros((p + 1, c), dtype=complex)
-    weights[0] = 1.0 + cvec[:, 0]
-    for i in range(1, p):
-        weights[i] = cvec[:, i] - cvec[:, i - 1]
-    weights[p] = -cvec[:, p - 1]
-    e = y - np.einsum("crp,cp->cr", x, a)
-    coef = np.zeros((c, p + 2), dtype=complex)
-    poly = np.concatenate([np.ones((c, 1)), -a], axis=1)   # 1 - sum a_k L^k
-    coef[:, :p + 1] += poly
-    coef[:, 1:] -= poly                                      # times (1 - L)
-    gain = np.sum(np.abs(coef) ** 2, axis=1)
-    spare = rows - p
-    u_res = np.nan_to_num(np.asarray(u_residual, dtype=float), nan=np.inf)
-    if spare >= 1:  # the fit's scatter, as in `extrapolate`
-        u_prony = np.sqrt(np.sum(np.abs(e) ** 2, axis=1) / spare / gain)
-        u_block = np.minimum(u_res, u_prony)
+    h = np.ascontiguousarray(history, dtype=np.complex128)
+    m, c = h.shape
+    nb = int(n_integration)
+    u = np.nan_to_num(np.asarray(u_block, dtype=float), nan=0.0, posinf=0.0)
+    um = (u / math.sqrt(nb) if u_mean is None else
+          np.nan_to_num(np.asarray(u_mean, dtype=float), nan=0.0, posinf=0.0))
+    if leak is not None and leak_var is not None:
+        lk = np.ascontiguousarray(leak, dtype=np.complex128)
+        lv = np.nan_to_num(np.asarray(leak_var, dtype=float), nan=0.0)
     else:
-        u_block = u_res
-    u_block = np.where(np.isfinite(u_block), u_block, 0.0)
-    u_block = np.where(plain, u_res0, u_block)
-    weights = np.where(ok[None], weights, np.array([1.0] + [0.0] * p)[:, None])
-    return z_inf, u_block, weights
-
-
-def _verdict(history, n_integration, z_inf, u_block, weights):
-    """The transient left in the integrated mean, its scale, and the noise allowance.
-
-    ``weights`` (q, C) express ``z_inf`` in the last q estimates (last first); the noise
-    gain is that of ``mean - z_inf`` as a combination of independent estimates.
-    """
-    mean = history[-n_integration:].mean(axis=0)
-    left = np.abs(mean - z_inf)
-    left = np.where(np.isfinite(left), left, np.inf)
-    scale = np.abs(mean)
-    q = weights.shape[0]
-    m = max(n_integration, q)
-    w = np.zeros((m, history.shape[1]), dtype=complex)
-    w[:n_integration] = 1.0 / n_integration
-    w[:q] -= weights
-    gain = np.sqrt(np.sum(np.abs(w) ** 2, axis=0))
-    allow = K_NOISE * u_block * gain + ROUNDOFF * scale
-    return left, scale, allow
-
-
-def residual_decaying(residual_rms: np.ndarray, dof: int) -> np.ndarray:
-    """Whether each channel's block residual is still shrinking (ringing, not noise).
-
-    Compares the median squared residual of the newer half of the last
-    ``FIT_DIFFS_HIGH`` blocks with the older half; under stationary white noise the log
-    of that ratio has a standard deviation of about ``2.51 / sqrt(dof h)`` (h blocks per
-    half), and a drop of more than ``K_NOISE`` of those is taken as a transient.
-    """
-    r2 = np.asarray(residual_rms, dtype=float)[-FIT_DIFFS_HIGH:] ** 2
-    h = r2.shape[0] // 2
-    if h < 3 or dof < 4:
-        return np.zeros(r2.shape[1:], dtype=bool)
-    older = np.median(r2[-2 * h:-h], axis=0)
-    newer = np.median(r2[-h:], axis=0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        drop = np.log(older / newer)
-    drop = np.nan_to_num(drop, nan=0.0, posinf=np.inf, neginf=0.0)
-    return drop > K_NOISE * 2.5066 / np.sqrt(dof * h)
+        lk, lv = np.zeros((0, c), dtype=np.complex128), np.zeros(c)
+    ok, worst, code, resid, dofs, orders, failing, wait = _check(
+        h, nb, u, um, float(tolerance), _CRIT, int(first) % c, bool(full), lk, lv,
+        bool(noise_grows) and bool(np.any(u > 0)), bool(linear))
+    return Verdict(settled=bool(ok), transient=float(worst), reason=REASONS[code],
+                   residual=resid, dof=dofs, orders=orders, wait=int(wait),
+                   failing=max(int(failing), 0))
