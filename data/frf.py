@@ -89,6 +89,23 @@ class ResponseSpec:
         return h, uh
 
 
+    def evaluate_joint(self, z: Mapping[str, complex], cov: np.ndarray, index: Mapping[str, int]):
+        """Response and its standard uncertainty from fundamentals ``z`` and their joint
+        covariance ``cov[a, b] = E[dz_a conj(dz_b)]`` (``index`` maps channel names to rows).
+
+        First order: ``dH = sign (dn - H' dd) / d`` with ``H' = n / d``, so
+        ``u_H^2 = |1/d|^2 (C_nn + |H'|^2 C_dd - 2 Re(conj(H') C_nd))``. Errors that the two
+        channels share (noise entering a loop once) cancel as they do in the ratio.
+        """
+        num, den = complex(z[self.numerator]), complex(z[self.denominator])
+        i, j = index[self.numerator], index[self.denominator]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = num / den
+            var = (cov[i, i].real + abs(r) ** 2 * cov[j, j].real
+                   - 2.0 * (np.conj(r) * cov[i, j]).real) / abs(den) ** 2
+        return self.sign * r, float(np.sqrt(max(var, 0.0)))
+
+
 def parse_responses(table: Mapping[str, Any]) -> tuple[ResponseSpec, ...]:
     if not isinstance(table, Mapping):
         raise ConfigError(f"[responses] must be a table of NAME = \"a/b\", got {table!r}")
@@ -123,6 +140,13 @@ class FRFPoint:
     #: further per-point values named in the sweep layout's ``extra`` (predictions: the
     #: solved amplitude at the nonlinearity and the number of solutions)
     extra: Mapping[str, Any] = field(default_factory=dict)
+    #: joint covariance ``E[dZ_a conj(dZ_b)]`` of the channels' fundamentals (C, C), in the
+    #: order of ``phasor``; None when not known (predictions)
+    covariance: np.ndarray | None = None
+    #: the noise floor's standard uncertainty of each channel's integrated fundamental
+    noise_floor: Mapping[str, float] = field(default_factory=dict)
+    #: why the point is not settled ("" when it is): see sinelab.sweep.steady.Verdict
+    reason: str = ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,6 +161,8 @@ class ChannelData:
     noise_rms: np.ndarray
     thd: np.ndarray
     snr_db: np.ndarray
+    #: the noise floor's standard uncertainty of the integrated fundamental, (n,)
+    noise_floor: np.ndarray | None = None
 
     @property
     def fundamental(self) -> np.ndarray:
@@ -201,6 +227,11 @@ class FRFDataset:
     responses: dict[str, ResponseData]
     diagnostics: dict[str, np.ndarray]
     metadata: dict[str, Any]
+    #: joint covariance of the channels' fundamentals, (n, C, C) in the order of
+    #: ``channels``; None in files without it (predictions, older files)
+    covariance: np.ndarray | None = None
+    #: the run's noise floor: duration_s, samples, channels, rms, frequency_hz, psd
+    noise_floor: dict[str, Any] | None = None
 
     def __len__(self) -> int:
         return int(self.frequency_hz.shape[0])
@@ -213,6 +244,38 @@ class FRFDataset:
                 f"response {name!r} is not in sweep {self.name!r}; responses: "
                 + (", ".join(self.responses) or "none")
             ) from None
+
+    def ratio(self, numerator: str, denominator: str, sign: float = 1.0):
+        """``sign * numerator / denominator`` of two channels' fundamentals per point, and
+        its standard uncertainty: from the joint covariance where the file has it (errors
+        the two channels share cancel, see :meth:`ResponseSpec.evaluate_joint`), else
+        with the channels' errors taken as independent.
+
+        Returns
+        -------
+        value : ndarray, complex, shape (n,)
+        uncertainty : ndarray, shape (n,)
+        """
+        for ch in (numerator, denominator):
+            if ch not in self.channels:
+                raise ConfigError(f"channel {ch!r} is not in sweep {self.name!r}; channels: "
+                                  + ", ".join(self.channels))
+        num = self.channels[numerator].fundamental
+        den = self.channels[denominator].fundamental
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = num / den
+            if self.covariance is not None and np.all(np.isfinite(self.covariance)):
+                names = list(self.channels)
+                i, j = names.index(numerator), names.index(denominator)
+                c = self.covariance
+                var = (c[:, i, i].real + np.abs(r) ** 2 * c[:, j, j].real
+                       - 2.0 * (np.conj(r) * c[:, i, j]).real) / np.abs(den) ** 2
+                u = np.sqrt(np.maximum(var, 0.0))
+            else:
+                un = self.channels[numerator].uncertainty[:, 0]
+                ud = self.channels[denominator].uncertainty[:, 0]
+                u = np.abs(r) * np.sqrt((un / np.abs(num)) ** 2 + (ud / np.abs(den)) ** 2)
+        return sign * r, u
 
     def to_dataframe(self):
         """One row per point: frequency, amplitude, every response (re, im, dB, deg, u),

@@ -251,12 +251,16 @@ class Store:
         return SweepWriter(self, g, layout, rows=int(points_planned))
 
 
-def _grow(g, name: str, dtype, rows: int, cols: int | None = None, units: str | None = None):
-    shape = (rows,) if cols is None else (rows, cols)
-    maxshape = (None,) if cols is None else (None, cols)
-    fill = {"f8": np.nan, "c16": complex(np.nan, np.nan)}.get(dtype)
-    ds = g.create_dataset(name, shape=shape, maxshape=maxshape, dtype=dtype,
-                          chunks=(256,) if cols is None else (256, cols), fillvalue=fill)
+def _grow(g, name: str, dtype, rows: int, cols=None, units: str | None = None):
+    """A dataset of ``rows`` rows (growable) and ``cols`` columns (an int or a shape)."""
+    inner = () if cols is None else ((cols,) if isinstance(cols, int) else tuple(cols))
+    if dtype == "str":
+        dtype = _h5py().string_dtype()
+    fill = {"f8": np.nan, "c16": complex(np.nan, np.nan)}.get(dtype) if isinstance(
+        dtype, str) else None
+    ds = g.create_dataset(name, shape=(rows, *inner), maxshape=(None, *inner), dtype=dtype,
+                          chunks=(256, *inner) if not inner or np.prod(inner) < 64 else
+                          (16, *inner), fillvalue=fill)
     if units is not None:
         ds.attrs["units"] = units
     return ds
@@ -294,6 +298,8 @@ class SweepWriter:
             add(base + "noise_rms", "f8", lambda p, c=c: p.noise_rms[c], unit=ch.unit)
             add(base + "thd", "f8", lambda p, c=c: p.thd[c], unit="1")
             add(base + "snr_db", "f8", lambda p, c=c: p.snr_db[c], unit="dB")
+            add(base + "noise_floor", "f8", lambda p, c=c: p.noise_floor.get(c, np.nan),
+                unit=ch.unit)
         for r in layout.responses:
             n = r.name
             unit = r.unit(units)
@@ -302,7 +308,17 @@ class SweepWriter:
                 unit=unit)
             group[f"responses/{n}"].attrs["expression"] = r.expression
             group[f"responses/{n}"].attrs["units"] = unit
+        n_ch = len(layout.channels)
+        nan_cov = np.full((n_ch, n_ch), complex(np.nan, np.nan))
+        add("covariance", "c16", lambda p: nan_cov if p.covariance is None else p.covariance,
+            (n_ch, n_ch))
+        group["covariance"].attrs["channels"] = [c.name for c in layout.channels]
+        group["covariance"].attrs["units"] = "row channel's unit x column channel's unit"
+        group["covariance"].attrs["description"] = (
+            "E[dZ_a conj(dZ_b)] of the fundamentals' errors, channels in the order of the "
+            "'channels' attribute")
         add("diagnostics/settled", "?", lambda p: p.settled)
+        add("diagnostics/reason", "str", lambda p: p.reason)
         add("diagnostics/transient", "f8", lambda p: p.transient, unit="1")
         add("diagnostics/settle_s", "f8", lambda p: p.settle_s, unit="s")
         add("diagnostics/integration_s", "f8", lambda p: p.integration_s, unit="s")
@@ -338,12 +354,37 @@ class SweepWriter:
             for ds, _ in self._ds:
                 ds.resize(self._capacity, axis=0)
         for ds, get in self._ds:
-            ds[k0:k1] = np.array([get(p) for p in self._pending], dtype=ds.dtype)
+            values = [get(p) for p in self._pending]
+            ds[k0:k1] = (np.array(values, dtype=object) if ds.dtype.kind == "O"
+                         else np.array(values, dtype=ds.dtype))
         self.n = k1
         self._pending.clear()
         self.group.attrs["points_written"] = self.n
         self.store.file.flush()
         self._last_write = time.monotonic()
+
+    def write_floor(self, summary: Mapping[str, Any]) -> None:
+        """The run's noise floor (:meth:`sinelab.sweep.noise_floor.NoiseFloor.summary`) as
+        group ``noise_floor``: its length, every channel's RMS and PSD."""
+        if "noise_floor" in self.group:
+            del self.group["noise_floor"]
+        g = self.group.create_group("noise_floor")
+        g.attrs["duration_s"] = float(summary["duration_s"])
+        g.attrs["samples"] = int(summary["samples"])
+        g.attrs["description"] = ("every channel recorded with the excitation at zero "
+                                  "before the run's first sweep")
+        names = list(summary["channels"])
+        units = self.layout.units
+        g.attrs["channels"] = names
+        rms = g.create_dataset("rms", data=np.asarray(summary["rms"], dtype=float))
+        rms.attrs["units"] = [units.get(c, "") for c in names]
+        fr = g.create_dataset("frequency_hz", data=np.asarray(summary["frequency_hz"], float))
+        fr.attrs["units"] = "Hz"
+        psd = g.create_dataset("psd", data=np.asarray(summary["psd"], dtype=float).reshape(
+            len(names), -1))
+        psd.attrs["units"] = [f"{units.get(c, '')}^2/Hz" for c in names]
+        psd.attrs["description"] = "one-sided power spectral density (Welch, Hann, 50 % overlap)"
+        self.store.file.flush()
 
     def finish(self, status: str) -> None:
         """Write what is queued, cut the datasets to the points written, set the status."""
@@ -374,6 +415,9 @@ def _read_group(g, name: str) -> FRFDataset:
     def arr(path):
         return np.asarray(g[path][:k])
 
+    def arr_or_nan(path):
+        return arr(path) if path in g else np.full(k, np.nan)
+
     channels = {}
     for c in g["channels"]:
         base = f"channels/{c}/"
@@ -381,7 +425,7 @@ def _read_group(g, name: str) -> FRFDataset:
             name=c, unit=str(g[f"channels/{c}"].attrs.get("units", "")),
             phasor=arr(base + "phasor"), uncertainty=arr(base + "uncertainty"),
             dc=arr(base + "dc"), noise_rms=arr(base + "noise_rms"), thd=arr(base + "thd"),
-            snr_db=arr(base + "snr_db"))
+            snr_db=arr(base + "snr_db"), noise_floor=arr_or_nan(base + "noise_floor"))
     responses = {}
     for r in g["responses"] if "responses" in g else []:
         rg = g[f"responses/{r}"]
@@ -394,6 +438,8 @@ def _read_group(g, name: str) -> FRFDataset:
         if d == "flags":
             for fl in g["diagnostics/flags"]:
                 diagnostics[fl] = arr(f"diagnostics/flags/{fl}")
+        elif g[f"diagnostics/{d}"].dtype.kind == "O":
+            diagnostics[d] = np.asarray(g[f"diagnostics/{d}"].asstr()[:k], dtype=object)
         else:
             diagnostics[d] = arr(f"diagnostics/{d}")
     metadata = {key: attr_value(value) for key, value in g.attrs.items()}
@@ -404,10 +450,27 @@ def _read_group(g, name: str) -> FRFDataset:
             except ValueError:
                 pass
     orders = np.asarray(g.attrs.get("harmonic_orders", np.arange(1, 2)))
+    cov = None
+    if "covariance" in g:
+        order = [attr_value(x) for x in g["covariance"].attrs.get("channels", [])]
+        cov = arr("covariance")
+        if order and order != list(channels):
+            # keep the covariance in the order of `channels`
+            idx = [order.index(c) for c in channels]
+            cov = cov[:, idx][:, :, idx]
+    floor = None
+    if "noise_floor" in g:
+        fg = g["noise_floor"]
+        floor = {"duration_s": float(fg.attrs["duration_s"]),
+                 "samples": int(fg.attrs["samples"]),
+                 "channels": [attr_value(x) for x in fg.attrs["channels"]],
+                 "rms": fg["rms"][()], "frequency_hz": fg["frequency_hz"][()],
+                 "psd": fg["psd"][()]}
     return FRFDataset(
         name=name, status=str(g.attrs["status"]), frequency_hz=arr("frequency_hz"),
         amplitude=arr("amplitude"), harmonics=orders, channels=channels,
-        responses=responses, diagnostics=diagnostics, metadata=metadata)
+        responses=responses, diagnostics=diagnostics, metadata=metadata, covariance=cov,
+        noise_floor=floor)
 
 
 def read_sweep(path, name: str | None = None) -> FRFDataset:
@@ -449,6 +512,9 @@ class StoreSink:
         attrs = dict(self.attrs, direction=plan.direction, sample_rate_hz=plan.sample_rate_hz)
         self.writers[plan.name] = self.store.create_sweep(
             plan.name, self.layout, points_planned=len(plan.points), attrs=attrs)
+
+    def noise_floor(self, plan, summary) -> None:
+        self.writers[plan.name].write_floor(summary)
 
     def point(self, plan, point: FRFPoint) -> None:
         self.writers[plan.name].append(point)

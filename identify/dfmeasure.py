@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sinelab.data.errors import ConfigError
-from sinelab.data.frf import FRFDataset, ResponseSpec
+from sinelab.data.frf import FRFDataset
 
 from .compare import DF_THD_MAX, _channel, _check_thd_max, quality_flags
 
@@ -114,9 +114,9 @@ class MeasuredDF:
     value : ndarray, complex, shape (n,)
         ``N = Z_out,1 / Z_in,1``, output unit per input unit.
     uncertainty : ndarray, shape (n,)
-        Standard uncertainty of ``N``, first order with the two channels' errors taken as
-        independent (as for every response). They share the noise of the input, so this is
-        an estimate, not a bound.
+        Standard uncertainty of ``N``, first order from the two channels' joint covariance
+        where the file has it (they share the noise of the input), else with their errors
+        taken as independent (:meth:`sinelab.data.frf.FRFDataset.ratio`).
     input_thd : ndarray, shape (n,)
         THD of the input channel.
     thd_max : float
@@ -161,10 +161,7 @@ def measured_df(dataset: FRFDataset, input: str = "phi_in", output: str = "phi_o
     thd_max = _check_thd_max(thd_max)
     cin = _channel(dataset, input, "input")
     cout = _channel(dataset, output, "output")
-    spec = ResponseSpec("N", f"{output}/{input}")
-    z = {input: cin.phasor[:, 0], output: cout.phasor[:, 0]}
-    u = {input: cin.uncertainty[:, 0], output: cout.uncertainty[:, 0]}
-    n, un = spec.evaluate(z, u)
+    n, un = dataset.ratio(output, input)
     thd = np.asarray(cin.thd, dtype=float).copy()
     with np.errstate(invalid="ignore"):
         valid = thd < thd_max

@@ -12,12 +12,11 @@ whatever the dead zone does to ``u``: a nonlinear drive's P fits as exactly as a
 one's. Sensor noise ``N`` on ``e`` makes the estimate ``-E/U = P - N/U`` exactly (the
 loop cancels from the ratio): good wherever ``|U|`` is well above the noise, least where
 the loop gain is high (``U = S I``, below ~50 Hz). Its uncertainty is propagated from the
-channels of the ratio (``e``, ``u``; ``o`` cancels) as independent, which is
-*conservative*: each channel's uncertainty comes from its broadband residual, which the
-loop colours (``u`` carries the noise through the controller's high-frequency gain), and
-the errors of ``e`` and ``u`` are correlated. On the simulated drive it overstates the
-actual scatter of P ~50x below 40 Hz, ~20x to 200 Hz, 5-8x to 1.5 kHz and ~2x above, so
-``chi2/dof`` of the right model is 0.01-0.1 and the 95 % intervals are wide
+channels of the ratio (``e``, ``u``; ``o`` cancels) with their joint covariance, which the
+sweep measures at every point from its noise floor (:mod:`sinelab.sweep.uncertainty`: the
+noise enters the loop once, so the errors of ``e`` and ``u`` are correlated, and the loop
+colours it). Older files without a covariance fall back to independent channels, which
+overstates the scatter of P up to ~50x at low frequency
 (:mod:`.fit_result` does not scale them down). The output-error alternative ``u_P/|P| =
 u_e/|E|`` understates the error tenfold near the lens resonance, where ``u`` is noise
 dominated. Any other response of the sweeps (``"PS"``, ``"OL"``, ``"S"``, ...) is fitted
@@ -179,8 +178,9 @@ def _available(ds: FRFDataset) -> list[str]:
 
 def _plant_measured(ds: FRFDataset) -> tuple[np.ndarray, np.ndarray]:
     """``P = OL / C`` and its relative standard uncertainty (complex, both components):
-    from the channels left in the ratio once the common one cancels (``-e/u``), else from
-    the two responses', all as independent."""
+    from the channels left in the ratio once the common one cancels (``-e/u``), with their
+    joint covariance where the file has it (:meth:`FRFDataset.ratio`), else from the two
+    responses', all as independent."""
     def rel(z, u):
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.asarray(u) / np.abs(z)
@@ -199,9 +199,10 @@ def _plant_measured(ds: FRFDataset) -> tuple[np.ndarray, np.ndarray]:
     if len(set(chans)) == 3 and all(ch in ds.channels for ch in chans):
         common = next(ch for ch in chans if chans.count(ch) == 2)
         if chans[:2].count(common) == 1:        # one above and one below the line
-            parts = [rel(ds.channels[ch].fundamental, ds.channels[ch].uncertainty[:, 0])
-                     for ch in chans if ch != common]
-            return value, np.sqrt(sum(p ** 2 for p in parts))
+            above = next(ch for ch in chans[:2] if ch != common)
+            below = next(ch for ch in chans[2:] if ch != common)
+            _, u = ds.ratio(above, below, s_ol.sign * s_c.sign)
+            return value, rel(value, u)
     return value, np.hypot(rel(ol.value, ol.uncertainty), rel(c.value, c.uncertainty))
 
 

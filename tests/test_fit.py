@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from sinelab.data.errors import ConfigError
+from sinelab.data.frf import COVERAGE_95
 from sinelab.identify.fit import (FREE_NAMES, fit_model, fitted_responses, load_datasets,
                                   write_parameter_file)
 from sinelab.instruments import open_instrument
@@ -85,9 +86,13 @@ def test_load_datasets_leaves_out_predictions(h5):
 def test_plant_estimate_is_plus_ol_over_c_and_its_uncertainty_covers_the_noise(sweeps):
     """P = OL/C = -e/u = y/u is the exact discrete plant (noise-free: within 1e-3 at every
     point, 1e-8 below 300 Hz, where the simulator's second-order sections differ from the
-    exact state space by 3e-9; -OL/C would be off by a factor -1). With noise the stated
-    uncertainty is conservative: the error over one component's sigma has median < 1 and
-    never exceeds 4."""
+    exact state space by 3e-9; -OL/C would be off by a factor -1). With noise, P's
+    uncertainty comes from the joint covariance of e and u (the noise enters the loop
+    once): on the linear drive it covers the error as stated (1.73 u at >= 90 % of the
+    points, measured 97 %; E|dP|^2/u^2 0.79). The nonlinear drive's noise grows with the
+    excitation where the dead zone opens, beyond what the floor at rest shows: its points
+    are flagged excess_scatter and take their own scatter, which covers 89 % (measured;
+    asserted >= 80 %), the worst point 4 u off."""
     model = CDDriveModel({k: v["value"] for k, v in load_parameters().items()})
     exact = model.plant(delay_s=1.5 / 90_000.0).discretise(90_000.0)
     for name in ("lin-clean", "lin-noisy", "nl-noisy"):
@@ -105,10 +110,15 @@ def test_plant_estimate_is_plus_ol_over_c_and_its_uncertainty_covers_the_noise(s
                                        / ds.channels["u"].fundamental, rtol=1e-3)
         else:
             ol, c = ds.responses["OL"], ds.responses["C"]
-            rel = np.hypot(ds.channels["e"].uncertainty[:, 0] / np.abs(ds.channels["e"].fundamental),
-                           ds.channels["u"].uncertainty[:, 0] / np.abs(ds.channels["u"].fundamental))
-            z = np.abs(np.log(q)) / (rel / math.sqrt(2))
-            assert np.median(z) < 1.0 and np.max(z) < 4.0, name
+            value, u = ds.ratio("e", "u", -1.0)
+            np.testing.assert_allclose(value, p, rtol=1e-12)
+            z = np.abs(p - exact.freqresp(f)) / u
+            if name == "lin-noisy":
+                assert np.mean(z <= COVERAGE_95) >= 0.9 and z.max() < 4.0, name
+                assert 0.5 < np.mean(z ** 2) < 1.5
+            else:
+                assert np.mean(z <= COVERAGE_95) >= 0.8 and z.max() < 6.0, name
+                assert ds.diagnostics["excess_scatter"].mean() > 0.5
             assert ol.value.size == c.value.size == 35
 
 
@@ -117,16 +127,19 @@ def test_plant_estimate_is_plus_ol_over_c_and_its_uncertainty_covers_the_noise(s
 
 @pytest.mark.parametrize("name", ["lin-noisy", "nl-noisy"])
 def test_fit_of_p_recovers_m_c_k_within_1_percent_with_intervals(sweeps, name):
-    """Noise 1e-10 m, alpha = 0 and alpha = 10: m, c, k within 1 % (measured: <= 0.16 %),
-    95 % intervals contain the truth. The stated uncertainties are conservative (chi2/dof
-    0.02-0.06 measured, asserted < 1), so the intervals are wide but bounded: half-widths
-    below 0.1 % (m) and 6 % (c, k)."""
+    """Noise 1e-10 m, alpha = 0 and alpha = 10: m, c, k within 1 % (measured: <= 0.4 %),
+    95 % intervals contain the truth. The uncertainties are the measured ones (the joint
+    covariance of e and u, see above): chi2/dof of the right model is near 1 (measured
+    0.76 linear, 2.1 nonlinear, whose grown noise the points' own scatter estimates), so
+    the intervals are the data's: half-widths below 0.1 % (m) and 6 % (c, k). (With the
+    channels taken as independent and their broadband residual as the noise, chi2/dof was
+    0.02-0.06: the intervals were 4-7x too wide.)"""
     r = fit_model(sweeps[name])
     assert r.responses == ("P",) and r.sweeps == (name,) and r.model == "cd-drive"
     for n, err in rel_errors(r).items():
         assert abs(err) < 0.01, (n, err)
         assert r.estimates[n].contains(TRUE[n]), n
-    assert 0 < r.reduced_chi2 < 1.0
+    assert 0.3 < r.reduced_chi2 < (1.5 if name == "lin-noisy" else 3.0)
     half = {n: (e.ci_high - e.ci_low) / 2 / TRUE[n] for n, e in r.estimates.items()}
     assert half["m"] < 1e-3 and half["c"] < 0.06 and half["k"] < 0.06, half
     assert r.n_residuals == 70 and r.dof == 67

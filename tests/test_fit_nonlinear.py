@@ -7,11 +7,13 @@ through the describing-function predictions of the same configs.
 
 The module fixture measures the drive once at 1, 3 and 9 mN (25 points, 10 Hz-2 kHz,
 sensor noise 1 nm RMS, seed 1, 8 harmonics above the fundamental), about 1.5 s. Measured on
-it, from the nominal start (10, 20 nm): the harmonic method is off by -0.004 % (alpha) and
--0.002 % (delta) from phi_in/phi_out, -0.003 % and -0.006 % from e/o, intervals holding
-the truth (seeds 2 and 3 alike, |z| < 1.3); without the noise model -0.15 % and -0.23 %;
-the describing-function method +1.5 % and +5.6 % with every point, +0.28 % and +1.2 % with
-``thd_max = 0.05``, its intervals missing delta either way.
+it, from the nominal start (10, 20 nm): the harmonic method is off by +0.014 % (alpha) and
++0.011 % (delta) from phi_in/phi_out, -0.007 % and +0.033 % from e/o, intervals holding
+the truth; without the noise model -0.085 % and -0.13 %; the describing-function method
++1.5 % and +5.1 % with every point, +0.28 % and +1.05 % with ``thd_max = 0.05``, its
+intervals missing delta either way. (Most points of these noisy nonlinear sweeps are
+flagged excess_scatter: the dead zone opens under the excitation and passes more noise
+than the floor at rest shows; their uncertainty is their own scatter.)
 """
 
 from __future__ import annotations
@@ -87,7 +89,7 @@ def test_harmonic_fit_recovers_alpha_and_delta(drive, channels):
 
 def test_harmonic_fit_without_the_noise_model_is_biased(drive):
     """Without the noise's smoothing of the dead zone (input_noise_rms = 0), delta comes
-    out low (measured -0.23 %; held: -0.4 to -0.1 %), outside its interval."""
+    out low (measured -0.13 %; held: -0.4 to -0.1 %), outside its interval."""
     plain = fit_nonlinearity(drive[0], method="harmonic", start=NOMINAL, input_noise_rms=0.0)
     err = errors(plain)["delta"]
     assert -0.004 < err < -0.001

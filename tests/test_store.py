@@ -65,7 +65,10 @@ def random_point(rng, index: int, harmonics: int, flags=FLAGS) -> FRFPoint:
         settled=bool(rng.integers(2)), transient=float(rng.uniform(0, 1e-4)),
         settle_s=float(rng.uniform(0, 1)), integration_s=float(rng.uniform(0, 1)),
         settle_blocks=int(rng.integers(0, 1000)),
-        flags={f: bool(rng.integers(2)) for f in flags})
+        flags={f: bool(rng.integers(2)) for f in flags},
+        covariance=cplx(len(names) ** 2).reshape(len(names), len(names)),
+        noise_floor={c: float(rng.uniform(0, 1e-3)) for c in names},
+        reason=str(rng.choice(["", "transient", "drift", "unexplained"])))
 
 
 CONFIG = {"name": "hand", "excitation": {"channel": "x", "amplitude": 1.0}, "list": [1, 2.5]}
@@ -113,8 +116,13 @@ def assert_dataset_holds(ds, points, harmonics, flags=FLAGS):
         assert_bits_equal(c.phasor, np.array([p.phasor[ch.name] for p in points], complex).reshape(n, harmonics + 1))
         assert_bits_equal(c.uncertainty,
                           np.array([p.uncertainty[ch.name] for p in points]).reshape(n, harmonics + 1))
-        for attr in ("dc", "noise_rms", "thd", "snr_db"):
+        for attr in ("dc", "noise_rms", "thd", "snr_db", "noise_floor"):
             assert_bits_equal(getattr(c, attr), [getattr(p, attr)[ch.name] for p in points])
+    # the covariance is read in the order of ds.channels (the file's own order of groups)
+    idx = [[c.name for c in CHANNELS].index(name) for name in ds.channels]
+    expect = np.array([p.covariance for p in points], dtype=complex).reshape(
+        n, len(CHANNELS), len(CHANNELS))
+    assert_bits_equal(ds.covariance, expect[:, idx][:, :, idx])
     for r in RESPONSES:
         d = ds.responses[r.name]
         assert d.expression == r.expression
@@ -122,7 +130,8 @@ def assert_dataset_holds(ds, points, harmonics, flags=FLAGS):
         assert_bits_equal(d.uncertainty, [p.response_uncertainty[r.name] for p in points])
     dg = ds.diagnostics
     assert set(dg) == {"settled", "transient", "settle_s", "integration_s", "settle_blocks",
-                       *flags}
+                       "reason", *flags}
+    assert list(dg["reason"]) == [p.reason for p in points]
     assert dg["settled"].dtype == bool and dg["settle_blocks"].dtype == np.int64
     assert_bits_equal(dg["settled"], [p.settled for p in points])
     for attr in ("transient", "settle_s", "integration_s", "settle_blocks"):
@@ -218,7 +227,14 @@ def sweeps(draw):
             response_uncertainty={r.name: draw(any_float) for r in RESPONSES},
             settled=draw(st.booleans()), transient=draw(any_float), settle_s=draw(finite),
             integration_s=draw(finite), settle_blocks=draw(st.integers(-2**63, 2**63 - 1)),
-            flags={f: draw(st.booleans()) for f in FLAGS}))
+            flags={f: draw(st.booleans()) for f in FLAGS},
+            covariance=np.array(draw(st.lists(st.complex_numbers(allow_nan=True,
+                                                                  allow_infinity=True),
+                                              min_size=len(names) ** 2,
+                                              max_size=len(names) ** 2)),
+                                complex).reshape(len(names), len(names)),
+            noise_floor={c: draw(any_float) for c in names},
+            reason=draw(st.sampled_from(["", "transient", "drift", "moving", "ünicode"]))))
     return harmonics, pts
 
 
@@ -306,7 +322,12 @@ def test_file_follows_the_documented_layout(measured):
             "diagnostics/settle_s": ((n,), np.float64, "s"),
             "diagnostics/integration_s": ((n,), np.float64, "s"),
             "diagnostics/settle_blocks": ((n,), np.int64, "1"),
+            "diagnostics/reason": ((n,), object, None),
             "diagnostics/flags/excess_scatter": ((n,), np.bool_, None),
+            "covariance": ((n, 2, 2), np.complex128, "row channel's unit x column channel's unit"),
+            "noise_floor/rms": ((2,), np.float64, None),
+            "noise_floor/frequency_hz": (None, np.float64, "Hz"),
+            "noise_floor/psd": (None, np.float64, None),
             "responses/H/value": ((n,), np.complex128, "V/V"),
             "responses/H/uncertainty": ((n,), np.float64, "V/V"),
         }
@@ -318,6 +339,7 @@ def test_file_follows_the_documented_layout(measured):
                 f"channels/{ch}/noise_rms": ((n,), np.float64, "V"),
                 f"channels/{ch}/thd": ((n,), np.float64, "1"),
                 f"channels/{ch}/snr_db": ((n,), np.float64, "dB"),
+                f"channels/{ch}/noise_floor": ((n,), np.float64, "V"),
             }
             assert g[f"channels/{ch}"].attrs["units"] == "V"
         found = []
@@ -326,9 +348,17 @@ def test_file_follows_the_documented_layout(measured):
         for path, (shape, dtype, units) in expected.items():
             ds = g[path]
             assert ds.dtype == dtype, path
-            assert ds[:].shape == shape, path
+            if shape is not None:
+                assert ds[:].shape == shape, path
             if units is not None:
                 assert ds.attrs["units"] == units, path
+        assert list(g["covariance"].attrs["channels"]) == ["x", "y"]
+        nf = g["noise_floor"]
+        assert list(nf.attrs["channels"]) == ["x", "y"]
+        assert list(nf["rms"].attrs["units"]) == ["V", "V"]
+        assert list(nf["psd"].attrs["units"]) == ["V^2/Hz", "V^2/Hz"]
+        assert nf["psd"].shape == (2, nf["frequency_hz"].shape[0])
+        assert nf.attrs["duration_s"] == nf.attrs["samples"] / FS > 0
         assert g["responses/H"].attrs["expression"] == "y/x"
         assert g["responses/H"].attrs["units"] == "V/V"
 
@@ -356,7 +386,7 @@ def test_plain_h5py_matches_read_sweep(measured):
 def test_dataframe_columns_and_values(measured):
     ds = read_sweep(measured)
     df = read_dataframe(measured)
-    diag = {"settled", "transient", "settle_s", "integration_s", "settle_blocks",
+    diag = {"settled", "transient", "settle_s", "integration_s", "settle_blocks", "reason",
             "excess_scatter"}
     head = ["frequency_hz", "amplitude", "H_re", "H_im", "H_mag_db", "H_phase_deg", "H_u",
             "x_abs", "x_thd", "x_snr_db", "y_abs", "y_thd", "y_snr_db"]
@@ -380,8 +410,9 @@ def test_dataframe_columns_and_values(measured):
             np.testing.assert_allclose(df[f"{ch}_abs"], np.hypot(z.real, z.imag), rtol=1e-15)
             assert_bits_equal(df[f"{ch}_thd"].to_numpy(), g[f"channels/{ch}/thd"][:])
             assert_bits_equal(df[f"{ch}_snr_db"].to_numpy(), g[f"channels/{ch}/snr_db"][:])
-        for d in diag - {"excess_scatter"}:
+        for d in diag - {"excess_scatter", "reason"}:
             assert_bits_equal(df[d].to_numpy(), g[f"diagnostics/{d}"][:])
+        assert list(df["reason"]) == list(g["diagnostics/reason"].asstr()[:])
         assert_bits_equal(df["excess_scatter"].to_numpy(),
                           g["diagnostics/flags/excess_scatter"][:])
     # the dataframe's phase is the wrapped one, within (-180, 180]
@@ -419,8 +450,9 @@ def assert_prefix_of(partial, full, k):
     assert_bits_equal(partial.frequency_hz, full.frequency_hz[:k])
     assert_bits_equal(partial.amplitude, full.amplitude[:k])
     for c in full.channels:
-        for attr in ("phasor", "uncertainty", "dc", "noise_rms", "thd", "snr_db"):
+        for attr in ("phasor", "uncertainty", "dc", "noise_rms", "thd", "snr_db", "noise_floor"):
             assert_bits_equal(getattr(partial.channels[c], attr), getattr(full.channels[c], attr)[:k])
+    assert_bits_equal(partial.covariance, full.covariance[:k])
     for r in full.responses:
         assert_bits_equal(partial.responses[r].value, full.responses[r].value[:k])
         assert_bits_equal(partial.responses[r].uncertainty, full.responses[r].uncertainty[:k])
