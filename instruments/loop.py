@@ -384,6 +384,14 @@ class LoopInstrument(InstrumentBase):
         self._description = dict(description or {})
         self.reset()
 
+    @property
+    def linear(self) -> bool:
+        """Whether the loop is LTI (no nonlinearity, or one that is a plain gain): its noise
+        under the excitation is then its noise floor's (limits count as linear: where they
+        clip, the point is flagged)."""
+        nle = self.loop.nonlinearity
+        return nle is None or nle.nonlinearity.linear
+
     def reset(self) -> None:
         self.program.reset()
         self._rng = np.random.default_rng(self.seed)

@@ -47,6 +47,8 @@ class LTIInstrument(InstrumentBase):
 
     kind = "sim:lti"
     flag_names = ()
+    #: an LTI system: its noise under the excitation is its noise floor's
+    linear = True
 
     def __init__(self, tf: TransferFunction | ModalSystem, sample_rate_hz: float, *,
                  noise_rms: float = 0.0,

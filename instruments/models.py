@@ -416,6 +416,11 @@ class Nonlinearity:
     code: int = -1
     name: str = ""
 
+    @property
+    def linear(self) -> bool:
+        """Whether ``phi`` is a plain gain for these parameters (a loop with it is LTI)."""
+        return False
+
     def phi(self, x):
         raise TypeError(f"{type(self).__name__} does not define phi")
 
@@ -447,6 +452,10 @@ class DeadZone(Nonlinearity):
     def __init__(self, alpha: float, delta: float):
         self.alpha = _positive("alpha", alpha)
         self.delta = _positive("delta", delta)
+
+    @property
+    def linear(self) -> bool:
+        return self.alpha == 0 or self.delta == 0   # phi = 0, or phi = alpha x
 
     def phi(self, x):
         x = np.asarray(x, dtype=float)

@@ -232,6 +232,8 @@ def _run_dask(todo, folder, client, progress, checkpoint, stats) -> None:
                 if plan.name not in points:
                     continue   # complete already
                 sink.begin(plan)
+                if plan.name in result.get("floors", {}):
+                    sink.noise_floor(plan, result["floors"][plan.name])
                 for p in points[plan.name]:
                     sink.point(plan, p)
                 sink.end(plan, "complete")

@@ -68,6 +68,9 @@ class JournalSink:
                                     sample_rate_hz=plan.sample_rate_hz)})
         self.journals[plan.name] = j
 
+    def noise_floor(self, plan, summary) -> None:
+        self.journals[plan.name].append({"record": "floor", "summary": summary})
+
     def point(self, plan, point) -> None:
         self.journals[plan.name].append({"record": "point", "point": point})
         if self.on_point is not None:
@@ -95,10 +98,13 @@ def _utc() -> str:
 def sweep_state(folder: Path, sweep: str) -> dict[str, Any]:
     """What a sweep's journal holds: begin record, points (by index), completion."""
     recs = read_records(folder / f"{sweep}.rec")
-    state = {"begin": None, "points": [], "complete": False, "finished_utc": ""}
+    state = {"begin": None, "points": [], "complete": False, "finished_utc": "",
+             "floor": None}
     for r in recs:
         if r["record"] == "begin":
             state["begin"] = r
+        elif r["record"] == "floor":
+            state["floor"] = r["summary"]   # a resumed sweep: the floor of its last run
         elif r["record"] == "point":
             state["points"].append(r["point"])
         elif r["record"] == "end":
@@ -201,9 +207,13 @@ def collect_variant(table: Mapping[str, Any],
     class Collect:
         def __init__(self):
             self.points: dict[str, list] = {}
+            self.floors: dict[str, Any] = {}
 
         def begin(self, plan):
             self.points[plan.name] = []
+
+        def noise_floor(self, plan, summary):
+            self.floors[plan.name] = summary
 
         def point(self, plan, point):
             self.points[plan.name].append(point)
@@ -217,7 +227,7 @@ def collect_variant(table: Mapping[str, Any],
         layout, attrs = sweep_layout_and_attrs(inst, cfg, _variant(table, cfg))
         if todo:
             Engine(inst, cfg.responses).run(todo, sink)
-    return {"points": sink.points, "layout": layout, "attrs": attrs}
+    return {"points": sink.points, "layout": layout, "attrs": attrs, "floors": sink.floors}
 
 
 

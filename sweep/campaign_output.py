@@ -120,7 +120,8 @@ def rebuild(campaign: Campaign, output, predictor=None, *, refresh_partial: bool
                 if not kept:
                     points = st["points"] if st["points"] is not None else \
                         sweep_state(folder, s)["points"][:n]
-                    write_sweep(store, s, begin, points, st["complete"], campaign.name, v.key)
+                    write_sweep(store, s, begin, points, st["complete"], campaign.name, v.key,
+                                floor=st.get("floor"))
                 row["points"] = n   # what the file holds
                 total[0] += n
             if campaign.predict and all_complete:
@@ -161,11 +162,13 @@ def rebuild(campaign: Campaign, output, predictor=None, *, refresh_partial: bool
 
 
 def write_sweep(store, name: str, begin, points, complete: bool, campaign_name: str,
-                key: str) -> None:
-    """One sweep of the output, from its journal's begin record and points."""
+                key: str, floor=None) -> None:
+    """One sweep of the output, from its journal's begin record, points and noise floor."""
     w = store.create_sweep(name, begin["layout"], points_planned=begin["points_planned"],
                            attrs=dict(begin["attrs"], campaign=campaign_name,
                                       started_utc=begin["started_utc"], variant_key=key))
+    if floor is not None:
+        w.write_floor(floor)
     w.extend(points)
     w.finish("complete" if complete else "partial")
 
@@ -187,7 +190,7 @@ def write_fragment(folder, sweep: str, campaign_name: str, key: str) -> None:
     if not st["complete"] or begin is None or begin.get("layout") is None:
         return
     write_atomically(fragment_path(folder, sweep), lambda store: write_sweep(
-        store, sweep, begin, st["points"], True, campaign_name, key))
+        store, sweep, begin, st["points"], True, campaign_name, key, floor=st.get("floor")))
 
 
 def _copy_fragment(f, folder: Path, sweep: str, key: str, n: int) -> bool:

@@ -108,13 +108,24 @@ def _measure(cfg, output, *, append=False, force=False, quiet=False):
 
 
 def _noise_limited_note(stats) -> str | None:
-    """A line on the settled points whose estimated transient exceeds the tolerance."""
-    if not stats.noise_limited:
-        return None
-    return (f"note: {stats.noise_limited} settled point(s) met the settling tolerance only "
-            f"within the noise allowance: estimated transient up to "
-            f"{stats.noise_limited_max:.2g} (relative); diagnostics/transient in the file "
-            f"has it per point")
+    """Lines on the unsettled points (by reason), the points flagged excess_scatter, and
+    the settled points whose estimated transient exceeds the tolerance (within their own
+    noise); None when there is nothing to say."""
+    lines = []
+    if stats.unsettled:
+        why = ", ".join(f"{n} {r or 'unknown'}" for r, n in sorted(
+            stats.reasons.items(), key=lambda kv: (-kv[1], kv[0])))
+        lines.append(f"note: {stats.unsettled} point(s) not settled within settling.max_s "
+                     f"({why}); diagnostics/reason in the file has it per point")
+    if stats.excess:
+        lines.append(f"note: {stats.excess} point(s) scatter more than the noise floor "
+                     "explains (flag excess_scatter): their uncertainty is their own scatter")
+    if stats.noise_limited:
+        lines.append(f"note: {stats.noise_limited} settled point(s) met the settling "
+                     f"tolerance only within their own noise: estimated transient up to "
+                     f"{stats.noise_limited_max:.2g} (relative); diagnostics/transient in "
+                     f"the file has it per point")
+    return "\n".join(lines) or None
 
 
 def _summary_line(d: dict) -> str:
@@ -163,6 +174,10 @@ def plan(config, points):
         total_lo += lo
         total_hi += hi
         click.echo(f"sweep {p.name} ({p.direction}): {len(p.points)} points")
+        if p.floor_samples:
+            click.echo(f"  noise floor first: {_fmt_s(p.floor_samples / p.sample_rate_hz)} "
+                       "with the excitation at zero (settling.noise_floor_s, lengthened to "
+                       "6 integrations of every point)")
         if points:
             click.echo(f"  {'#':>4} {'frequency_hz':>13} {'amplitude':>11} {'periods/blk':>11} "
                        f"{'samples/blk':>11} {'settle blk':>12} {'int blk':>7} {'time_s':>17}")

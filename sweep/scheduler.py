@@ -40,11 +40,15 @@ from sinelab.instruments.base import Instrument
 
 from . import steady
 from .demod import BlockEstimate, Demodulator, combine
-from .plan import PointPlan, SweepPlan, ramp_blocks_for
+from .noise_floor import NoiseFloor
+from .plan import PointPlan, SweepPlan, floor_samples, ramp_blocks_for
+from .uncertainty import point_uncertainty, residual_uncertainty
 
 
 #: most repetitions of a point whose record a repeat flag invalidated
 MAX_REPEATS = 3
+#: a point failing its check is checked again after at most 1/BACKOFF of its blocks
+BACKOFF = 16
 
 
 class Sink(Protocol):
@@ -67,12 +71,18 @@ class RunStats:
     blocks: int = 0
     points: int = 0
     unsettled: int = 0
-    #: settled points whose estimated transient exceeds the tolerance: they passed only
-    #: within the noise allowance, which ringing of other modes can inflate
+    #: settled points whose estimated transient exceeds the tolerance: they passed within
+    #: the noise of their own integrated estimate (see sinelab.sweep.steady, KAPPA)
     noise_limited: int = 0
     #: the largest estimated relative transient among those points
     noise_limited_max: float = 0.0
+    #: unsettled points by reason (see sinelab.sweep.steady.Verdict.reason)
+    reasons: dict[str, int] = field(default_factory=dict)
+    #: points flagged excess_scatter
+    excess: int = 0
     repeats: int = 0
+    #: noise floors recorded again after a stream fault
+    floor_repeats: int = 0
     sweeps: list[str] = field(default_factory=list)
 
     @property
@@ -131,8 +141,16 @@ class Engine:
         self.flag_names = tuple(instrument.flag_names)
         self.record_delay = int(getattr(instrument, "record_delay_samples", 0) or 0)
         self.repeat_flags = tuple(getattr(instrument, "repeat_flags", ()) or ())
+        self.index = {c: i for i, c in enumerate(self.channels)}
         self.theta = 0.0
         self.stats = RunStats()
+        #: the run's noise floor (recorded by :meth:`run` before its first sweep)
+        self.floor: NoiseFloor | None = None
+        #: the floor's record still had a stream fault after MAX_REPEATS attempts
+        self.floor_faulty = False
+        #: a nonlinear instrument's noise under the excitation may exceed its floor (a
+        #: linear one's is its floor's: ``instrument.linear``, absent on hardware)
+        self.noise_grows = not bool(getattr(instrument, "linear", False))
 
     # -- instrument access -------------------------------------------------------------
     def _play(self, output: str, block: np.ndarray):
@@ -179,7 +197,10 @@ class Engine:
                 else p.settle_blocks_min) + lag + nb
         # the record's first sample answers the excitation D samples earlier
         lag_phase = 2.0 * np.pi * p.frequency_hz / fs * self.record_delay
+        floor = self.floor.at(dem, nb) if self.floor is not None else None
+        zeros = np.zeros(len(self.channels))
         z_rows: list[np.ndarray] = []   # per block (C, H)
+        phase_rows: list[float] = []       # per block: the excitation phase it starts at
         dc_rows: list[np.ndarray] = []
         ss_rows: list[np.ndarray] = []
         if lag:
@@ -193,6 +214,8 @@ class Engine:
                 if rec.flags.get(k):
                     flags[k] = True
         chunk = first_check - lag
+        verdict = None
+        failing = 0
         while True:
             # play `chunk` blocks in one call and demodulate them together
             phases = (self.theta + dem.step * np.arange(chunk)) % (2.0 * np.pi)
@@ -205,37 +228,49 @@ class Engine:
                 [rec.data[c] for c in self.channels])
             data = data.reshape(len(self.channels), chunk, p.block_samples)
             est = dem.blocks(data, phases - lag_phase if self.record_delay else phases)
+            phase_rows.extend(phases - lag_phase if self.record_delay else phases)
             z_rows.extend(est.z)
             dc_rows.extend(est.dc)
             ss_rows.extend(est.residual_ss)
             m = len(z_rows)
-            ests = BlockEstimate(z=np.stack(z_rows[-nb:]), dc=np.stack(dc_rows[-nb:]),
-                                 residual_ss=np.stack(ss_rows[-nb:]), dof=est.dof,
-                                 unit_u=est.unit_u)
-            with np.errstate(invalid="ignore"):
-                u_res = np.median(np.sqrt(ests.residual_ss / est.dof), axis=0) * est.unit_u[0] \
-                    if est.dof > 0 else np.full(len(self.channels), np.nan)
+            # no floor: no noise is known, and the check takes a white residual for noise
+            u_block = floor.u_block[:, 0] if floor is not None else zeros
             # the first block of a point also holds the non-modal part of the step
             # (delay lines, feedthrough): leave it out of the transient fit; the check
             # looks at the last `steady.HISTORY` blocks at most
-            first = max(1, len(z_rows) - max(nb, steady.HISTORY))
+            first = max(1, m - max(nb, steady.HISTORY))
             history = np.stack([z[:, 0] for z in z_rows[first:]])
-            rms = None
-            if est.dof > 0:
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    rms = np.sqrt(np.stack(ss_rows[first:]) / est.dof)
             final = m + lag >= last
-            settled, transient = steady.check(history, nb, u_res, tol, final=final,
-                                              residual_rms=rms, dof=est.dof)
-            if settled or final:
+            leak = steady.drift_leaks(np.stack(dc_rows[first:]), dem.drift_leak(),
+                                      np.asarray(phase_rows[first:]))
+            if floor is not None:
+                ring = dict(leak=leak, leak_var=floor.leak_var, u_mean=floor.u_mean[:, 0],
+                            noise_grows=self.noise_grows, linear=not self.noise_grows)
+            else:
+                ring = dict(leak=leak, leak_var=zeros, u_mean=zeros, noise_grows=True)
+            # while blocks can come, the check stops at the first channel that fails
+            # (starting with the one that failed last); the stored verdict judges all
+            verdict = steady.check(history, nb, u_block, tol, first=failing, full=final,
+                                   **ring)
+            if verdict.settled or final:
                 break
-            chunk = 1
-            if len(history) < steady.CONFIRM_BLOCKS and steady.check(history, nb, u_res,
-                                                                      tol)[0]:
-                # it waits only for the blocks of the higher-order fit: play them at once
-                chunk = min(steady.CONFIRM_BLOCKS - len(history), last - (m + lag))
+            failing = verdict.failing
+            # a point that keeps failing is checked less often: at most every 1/16 of
+            # the blocks it has had (so it settles at most 6 % later than it could)
+            chunk = max(1, min(max(verdict.wait, m // BACKOFF), last - (m + lag)))
         settle = m + lag - nb
+        ests = BlockEstimate(z=np.stack(z_rows[-nb:]), dc=np.stack(dc_rows[-nb:]),
+                             residual_ss=np.stack(ss_rows[-nb:]), dof=est.dof,
+                             unit_u=est.unit_u)
         pe = combine(ests)
+        if floor is not None:
+            unc = point_uncertainty(ests.z, pe.z, floor, verdict.residual, verdict.dof, tol)
+            u_all, cov, excess = unc.u, unc.cov, unc.excess
+            u_floor = unc.u_floor
+        else:
+            unc = residual_uncertainty(ests.z, pe.z, verdict.residual, verdict.dof)
+            u_all, cov, excess = unc.u, unc.cov, unc.excess
+            u_floor = unc.u_floor
 
         n_orders = plan.integration.harmonics + 1
         pad = n_orders - p.harmonics_valid
@@ -244,27 +279,28 @@ class Engine:
             return np.concatenate((a, np.full(pad, fill, dtype=a.dtype)))
 
         phasor = {c: padded(pe.z[i], np.nan + 0j) for i, c in enumerate(self.channels)}
-        unc = {c: padded(pe.u[i], np.nan) for i, c in enumerate(self.channels)}
+        unc_d = {c: padded(u_all[i], np.nan) for i, c in enumerate(self.channels)}
         z1 = {c: pe.z[i, 0] for i, c in enumerate(self.channels)}
-        u1 = {c: pe.u[i, 0] for i, c in enumerate(self.channels)}
         resp, resp_u = {}, {}
         for r in self.responses:
-            resp[r.name], resp_u[r.name] = r.evaluate(z1, u1)
+            resp[r.name], resp_u[r.name] = r.evaluate_joint(z1, cov, self.index)
         thd, snr = pe.thd, pe.snr_db
-        flags["excess_scatter"] = bool(np.any(pe.excess))
+        flags["excess_scatter"] = bool(np.any(excess))
         return FRFPoint(
             index=p.index, frequency_hz=p.frequency_hz, amplitude=p.amplitude, phasor=phasor,
-            uncertainty=unc,
+            uncertainty=unc_d,
             dc={c: float(pe.dc[i]) for i, c in enumerate(self.channels)},
             noise_rms={c: float(pe.sigma[i]) for i, c in enumerate(self.channels)},
             thd={c: float(thd[i]) for i, c in enumerate(self.channels)},
             snr_db={c: float(snr[i]) for i, c in enumerate(self.channels)},
             response={k: complex(v) for k, v in resp.items()},
             response_uncertainty={k: float(v) for k, v in resp_u.items()},
-            settled=settled, transient=transient,
+            settled=verdict.settled, transient=verdict.transient,
             settle_s=settle * p.block_samples / fs,
             integration_s=p.integration_blocks * p.block_samples / fs,
-            settle_blocks=settle, flags=flags)
+            settle_blocks=settle, flags=flags, covariance=cov,
+            noise_floor={c: float(u_floor[i]) for i, c in enumerate(self.channels)},
+            reason=verdict.reason)
 
     def _measure_valid(self, plan: SweepPlan, p: PointPlan) -> FRFPoint:
         """:meth:`measure_point`, again while a repeat flag invalidates the record."""
@@ -278,6 +314,34 @@ class Engine:
             point = self.measure_point(plan, p)
         return replace(point, extra={**point.extra, "repeats": repeats})
 
+    def record_floor(self, plan: SweepPlan, samples: int) -> NoiseFloor | None:
+        """Record every channel with the excitation at zero for ``samples`` samples (in
+        chunks of at most a quarter of a second), before anything is played. A stream
+        fault (a repeat flag: the record has a gap) records it again, up to
+        :data:`MAX_REPEATS` times (counted in ``stats.floor_repeats``); a record still
+        faulty then is not used (None: the run goes without a floor, as with
+        ``noise_floor_s = 0``, and ``floor_faulty`` says why)."""
+        fs = self.instrument.sample_rate_hz
+        chunk = max(1, int(fs // 4))
+        for attempt in range(MAX_REPEATS + 1):
+            parts = []
+            faulty = False
+            done = 0
+            while done < samples:
+                n = min(chunk, samples - done)
+                rec = self._play(plan.excitation_channel, np.zeros(n))
+                parts.append(rec.matrix if rec.matrix is not None else np.stack(
+                    [rec.data[c] for c in self.channels]))
+                faulty |= any(bool(rec.flags.get(k)) for k in self.repeat_flags)
+                done += n
+            if not faulty or attempt == MAX_REPEATS:
+                break
+            self.stats.floor_repeats += 1
+        self.floor_faulty = faulty
+        if faulty:
+            return None
+        return NoiseFloor(np.concatenate(parts, axis=1), fs, self.channels)
+
     # -- whole runs ----------------------------------------------------------------------
     def run(self, plans: Sequence[SweepPlan], sink: Sink) -> RunStats:
         """Measure every plan in order on the running instrument, feeding ``sink``.
@@ -290,12 +354,17 @@ class Engine:
         t_start = time.perf_counter()
         plans = [p for p in plans if p.points]
         last_point: tuple[SweepPlan, PointPlan] | None = None
+        floor_n = floor_samples(plans) if plans else 0
         try:
             for i, plan in enumerate(plans):
                 sink.begin(plan)
                 self.stats.sweeps.append(plan.name)
                 status = "partial"
                 try:
+                    if i == 0 and floor_n:
+                        self.floor = self.record_floor(plan, floor_n)
+                    if self.floor is not None and hasattr(sink, "noise_floor"):
+                        sink.noise_floor(plan, self.floor.summary())
                     for k, p in enumerate(plan.points):
                         last_point = (plan, p)  # before the ramp-in: a failure there ramps out too
                         if i == 0 and k == 0:
@@ -304,6 +373,10 @@ class Engine:
                         sink.point(plan, point)
                         self.stats.points += 1
                         self.stats.unsettled += not point.settled
+                        if not point.settled:
+                            self.stats.reasons[point.reason] = \
+                                self.stats.reasons.get(point.reason, 0) + 1
+                        self.stats.excess += bool(point.flags.get("excess_scatter"))
                         if point.settled and point.transient > plan.settling.tolerance:
                             self.stats.noise_limited += 1
                             self.stats.noise_limited_max = max(self.stats.noise_limited_max,

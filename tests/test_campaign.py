@@ -151,8 +151,14 @@ def file_arrays(path: Path) -> dict[str, dict]:
     with h5py.File(path, "r") as f:
         for name, g in f["sweeps"].items():
             arrays = {}
-            g.visititems(lambda p, obj: arrays.__setitem__(p, obj[()])
-                         if isinstance(obj, h5py.Dataset) else None)
+
+            def keep(p, obj):
+                if isinstance(obj, h5py.Dataset):
+                    v = obj[()]
+                    # strings (diagnostics/reason) as fixed-width bytes, compared by value
+                    arrays[p] = v.astype("S16") if v.dtype.kind == "O" else v
+
+            g.visititems(keep)
             out[name] = {"n": int(g.attrs["points_written"]), "status": str(g.attrs["status"]),
                          "arrays": arrays}
     with Store(path, "r") as s:
@@ -162,6 +168,11 @@ def file_arrays(path: Path) -> dict[str, dict]:
 
 def rows_bytes(a: np.ndarray, k: int) -> bytes:
     return np.ascontiguousarray(a[:k]).tobytes()
+
+
+def per_point(arrays: dict) -> dict:
+    """The per-point datasets (the noise floor is the run's: a resumed sweep has its own)."""
+    return {p: a for p, a in arrays.items() if not p.startswith("noise_floor/")}
 
 
 def journal_bytes(folder: Path) -> dict[str, bytes]:
@@ -184,7 +195,7 @@ def assert_prefix_kept(before: dict, after: dict) -> None:
         assert new["n"] >= old["n"], (name, old["n"], new["n"])
         if old["status"] == "complete":
             assert new["status"] == "complete", name
-        for path, a in old["arrays"].items():
+        for path, a in per_point(old["arrays"]).items():
             assert rows_bytes(new["arrays"][path], old["n"]) == rows_bytes(a, old["n"]), \
                 f"{name}/{path}: rows measured before the kill changed"
 
@@ -423,11 +434,13 @@ def record_offsets(data: bytes) -> list[int]:
 
 
 @pytest.mark.parametrize("where", ["begin header", "begin payload", "empty file",
-                                   "point header", "point payload", "end record"])
+                                   "floor record", "point header", "point payload",
+                                   "end record"])
 def test_a_torn_journal_record_is_cut_and_remeasured(tmp_path, where):
     """What a kill in the middle of a journal append leaves (a record cut anywhere), made
     exactly: the torn record is dropped, its sweep resumes there (from scratch if the cut
-    is in the begin record, which is written again) and nothing before it changes."""
+    is in the begin record, which is written again, or in the noise floor's) and nothing
+    before it changes."""
     runner = CliRunner()
     camp = lti_campaign(tmp_path, {"full": 1.0})
     out = tmp_path / "levels.h5"
@@ -435,12 +448,12 @@ def test_a_torn_journal_record_is_cut_and_remeasured(tmp_path, where):
     whole = file_arrays(out)["full"]
     rec = journal_dir(out) / "full.rec"
     data = rec.read_bytes()
-    offs = record_offsets(data)   # begin, 6 points, end
-    assert len(offs) == 8
+    offs = record_offsets(data)   # begin, noise floor, 6 points, end
+    assert len(offs) == 9
     cut = {"begin header": 5, "begin payload": offs[1] - 7, "empty file": 0,
-           "point header": offs[4] + 3, "point payload": offs[5] - 1,
-           "end record": offs[7] + 20}[where]
-    kept = sum(1 for o in offs[1:7] if o + 12 <= cut and
+           "floor record": offs[2] - 5, "point header": offs[5] + 3,
+           "point payload": offs[6] - 1, "end record": offs[8] + 20}[where]
+    kept = sum(1 for o in offs[2:8] if o + 12 <= cut and
                (offs[offs.index(o) + 1] <= cut))   # whole point records before the cut
     rec.write_bytes(data[:cut])
     out.unlink()
@@ -450,7 +463,7 @@ def test_a_torn_journal_record_is_cut_and_remeasured(tmp_path, where):
     got = file_arrays(out)["full"]
     assert got["status"] == "complete" and got["n"] == 6
     assert len(journal_points(journal_dir(out))["full"]) == 6
-    for path, a in whole["arrays"].items():
+    for path, a in per_point(whole["arrays"]).items():
         assert rows_bytes(got["arrays"][path], kept) == rows_bytes(a, kept), (path, kept)
     # the rest restarted with a ramp-in and fixed settling of 20 periods: of a first-order
     # low-pass (tau = 1.6 ms) whose state differs at the restart, at most exp(-20 periods /

@@ -203,26 +203,30 @@ def test_noise_free_settled_run_reports_no_unsettled_points(measured):
     assert read_sweep(out).diagnostics["settled"].all()
 
 
-def test_run_notes_the_points_that_passed_only_within_the_noise_allowance(runner, tmp_path):
-    """The shipped nonlinear drive at 3 mN (noise-free, but the dead zone's distortion
-    beyond the fitted harmonics stays in the block residual, which does not decay): some
-    points meet the tolerance only within that allowance; `sweep run` says how many and
-    the largest estimated transient, the same as the file's diagnostics (settled and
-    transient > tolerance)."""
+def test_run_notes_the_unsettled_points_by_reason(runner, tmp_path):
+    """The shipped nonlinear drive at 3 mN: some points do not settle within max_s (the
+    dead zone's loop does not settle to 1e-4 everywhere); `sweep run` counts them by
+    reason and the excess-scatter points, the same as the file's diagnostics."""
+    import collections
+
     from sinelab.data import shipped_path
 
     cfg = shipped_path("examples/cd-nominal-3mN.toml")
     out = tmp_path / "cd.h5"
     result = ok(invoke(runner, "run", cfg, "-o", out, "-q"))
-    first, note = result.stdout.strip().splitlines()
-    assert first.startswith(f"wrote cd-nominal-3mN to {out}: 80 points, 0 unsettled, ")
+    first, *notes = result.stdout.strip().splitlines()
     d = read_sweep(out).diagnostics
-    counted = d["settled"] & (d["transient"] > load_config(cfg).plans()[0].settling.tolerance)
-    assert counted.sum() >= 1
-    assert note == (f"note: {counted.sum()} settled point(s) met the settling tolerance "
-                    f"only within the noise allowance: estimated transient up to "
-                    f"{d['transient'][counted].max():.2g} (relative); diagnostics/transient "
-                    f"in the file has it per point")
+    unsettled = int(np.sum(~d["settled"]))
+    assert first.startswith(f"wrote cd-nominal-3mN to {out}: 80 points, {unsettled} unsettled, ")
+    assert unsettled >= 1
+    why = collections.Counter(d["reason"][~d["settled"]])
+    expect = ", ".join(f"{n} {r}" for r, n in sorted(why.items(), key=lambda kv: (-kv[1], kv[0])))
+    assert notes[0] == (f"note: {unsettled} point(s) not settled within settling.max_s "
+                        f"({expect}); diagnostics/reason in the file has it per point")
+    excess = int(np.sum(d["excess_scatter"]))
+    if excess:
+        assert notes[1].startswith(f"note: {excess} point(s) scatter more than the noise floor")
+    assert set(d["reason"][d["settled"]]) == {""}
 
 
 def test_show_lists_the_sweep_and_its_points(runner, measured):

@@ -156,13 +156,16 @@ stop_hz = 1000.0
 points = 40
 [settling]
 mode = "fixed"
-min_s = 1.0
+min_s = 3.0
 [integration]
 periods = 10
 harmonics = 2
 [responses]
 H = "y/x"
 """
+# 3 s of fixed settling: the resonance's 0.16 s time constant leaves 1.7e-3 after 1 s at the
+# points next to it, which the steady-state check (rightly) calls unsettled and the fit
+# leaves out
 
 
 def test_fit_rational_writes_a_sim_lti_table(tmp_path):

@@ -111,8 +111,11 @@ def test_shipped_example_parses_to_its_toml(name):
         with pytest.raises((InstrumentError, ConfigError)) as info:
             open_instrument(cfg.instrument)
         msg = str(info.value)
+        # whichever part of the chain is missing on this machine (fresh: no PortAudio
+        # until the sound-card tests install it; no NI-DAQmx driver anywhere here)
         assert any(w in msg for w in ("NI-DAQmx", "daq extra", "instrument.device",
-                                      "soundcard extra")), msg
+                                      "soundcard extra", "PortAudio library is missing",
+                                      "PortAudio cannot list the devices")), msg
         return
     with open_instrument(cfg.instrument) as inst:  # the instrument keys are valid too
         assert inst.sample_rate_hz == cfg.sample_rate_hz

@@ -252,6 +252,10 @@ def test_excitation_is_phase_continuous_and_ramped():
     assert list(sink.points) == ["p-up", "p-down"]
     assert [p.frequency_hz for p in sink.points["p-down"]] == list(freqs[::-1])
     played = np.concatenate(inst.blocks)
+    # the noise floor first, with the excitation at zero
+    n_floor = plans[0].floor_samples
+    assert n_floor > 0 and not np.any(played[:n_floor])
+    played = played[n_floor:]
     # cut what was played into blocks: the ramp-in (blocks of the first point), every
     # point's settling and integration blocks, then the ramp-out (of the last point)
     first, last = plans[0].points[0], plans[-1].points[-1]

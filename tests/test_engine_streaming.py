@@ -43,10 +43,12 @@ class Buffered(InstrumentBase):
                       flags={"input_overflow": self.calls in self.faults})
 
 
-def plans(points=30, mode="adaptive"):
+def plans(points=30, mode="adaptive", periods=5, noise_floor_s=1.0):
     return make_plans(name="res", sample_rate_hz=FS, excitation_channel="x",
                       frequency_hz=frequency_grid(start_hz=10, stop_hz=1000, points=points),
-                      amplitude=1.0, settling=Settling(mode=mode, tolerance=3e-5, periods=5),
+                      amplitude=1.0, settling=Settling(mode=mode, tolerance=3e-5,
+                                                      periods=periods,
+                                                      noise_floor_s=noise_floor_s),
                       integration=Integration(periods=10, harmonics=2))
 
 
@@ -65,7 +67,10 @@ def test_a_declared_record_delay_is_compensated_exactly():
 
     for mode in ("adaptive", "fixed"):
         inner, num, den = resonance_instrument()
-        sink, _ = run(Buffered(inner, 1234), plans(mode=mode))
+        # fixed: 60 periods, so that a good part of the points settles (5 did before the
+        # steady-state check became strict about the resonance's slow decay)
+        sink, _ = run(Buffered(inner, 1234), plans(mode=mode,
+                                                   periods=5 if mode == "adaptive" else 60))
         pts = sink.points["res"]
         f = np.array([p.frequency_hz for p in pts])
         r = output_response(pts) / zoh_reference(num, den, FS, 3, f)
@@ -98,9 +103,10 @@ def test_an_undeclared_delay_shows_as_its_phase_slope():
 
 def test_invalidated_points_are_measured_again_and_counted():
     inner, num, den = resonance_instrument()
-    # a fault on every 17th call: some points hit once, some twice in a row
+    # a fault on every 17th call: some points hit once, some twice in a row (no noise
+    # floor, whose calls would take some of the faults: see the next test)
     inst = Buffered(inner, 400, faults={k for k in range(1, 2000) if k % 17 in (0, 1)})
-    sink, stats = run(inst, plans(points=12, mode="fixed"))
+    sink, stats = run(inst, plans(points=12, mode="fixed", noise_floor_s=0.0))
     pts = sink.points["res"]
     repeats = [p.extra["repeats"] for p in pts]
     assert sum(repeats) == stats.repeats >= 2 and max(repeats) <= MAX_REPEATS
@@ -109,10 +115,35 @@ def test_invalidated_points_are_measured_again_and_counted():
     assert err_db[settled].max() < 1e-3
 
 
+def test_a_fault_during_the_noise_floor_records_it_again():
+    """A stream fault in the noise floor's record (calls 2 and 3 of its chunks): the
+    floor is recorded again, counted, and the sweep's points are as without the fault
+    (the delay line is the same zeros), bit for bit."""
+    clean_inner, _, _ = resonance_instrument()
+    clean, _ = run(Buffered(clean_inner, 100), plans(points=3, mode="fixed"))
+    inner, _, _ = resonance_instrument()
+    inst = Buffered(inner, 100, faults={2, 3})
+    sink, stats = run(inst, plans(points=3, mode="fixed"))
+    assert stats.floor_repeats == 1 and stats.repeats == 0
+    for a, b in zip(sink.points["res"], clean.points["res"]):
+        assert a.response["H"] == b.response["H"] and a.noise_floor == b.noise_floor
+
+
+def test_a_floor_that_stays_faulty_is_not_used():
+    inner, _, _ = resonance_instrument()
+    from sinelab.sweep.plan import floor_samples
+    n_calls = -(-floor_samples(plans(points=2, mode="fixed")) // int(FS // 4))
+    # every call of every attempt at the floor faults, none of the points' calls
+    inst = Buffered(inner, 100, faults=set(range(1, 4 * n_calls + 1)))
+    sink, stats = run(inst, plans(points=2, mode="fixed"))
+    assert stats.floor_repeats == 3
+    assert all(np.isnan(v) for p in sink.points["res"] for v in p.noise_floor.values())
+
+
 def test_a_persistent_fault_gives_up_after_max_repeats_and_stays_flagged():
     inner, _, _ = resonance_instrument()
     inst = Buffered(inner, 100, faults=set(range(1, 10_000)))
-    sink, stats = run(inst, plans(points=2, mode="fixed"))
+    sink, stats = run(inst, plans(points=2, mode="fixed", noise_floor_s=0.0))
     pts = sink.points["res"]
     assert [p.extra["repeats"] for p in pts] == [MAX_REPEATS, MAX_REPEATS]
     assert all(p.flags["input_overflow"] for p in pts)
