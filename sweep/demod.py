@@ -102,6 +102,7 @@ class Demodulator:
         #: excitation phase advance over one block, rad
         self.step = omega * self.n
         self._drift: np.ndarray | None = None
+        self._check: np.ndarray | None = None
         self._orders = np.arange(1, self.h + 1)
 
     def drift_leak(self) -> np.ndarray:
@@ -121,6 +122,16 @@ class Demodulator:
     def dc_filter(self) -> np.ndarray:
         """The fit's constant as one filter, shape (N,): ``data @ filter`` is a block's DC."""
         return np.ascontiguousarray(self.basis.T @ self.ginv[:, 0])
+
+    def check_filter(self) -> np.ndarray:
+        """What the steady-state check needs of a block, as three filters, shape (N, 3):
+        the fundamental's local real and imaginary parts and the DC, exactly as
+        :meth:`blocks` gives them, at three products a sample instead of ``1 + 2H``
+        (the harmonics are demodulated for the integrated blocks only)."""
+        if self._check is None:
+            h = self.h
+            self._check = np.ascontiguousarray(self.basis.T @ self.ginv[:, [1, h + 1, 0]])
+        return self._check
 
     def fundamental_filter(self) -> np.ndarray:
         """The fit's fundamental as one linear filter, shape (N, 2): ``data @ filter`` gives

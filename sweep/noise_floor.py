@@ -47,7 +47,7 @@ from .quantiles import chi2_quantile
 
 #: floor blocks of a point's fundamental (more where FLOOR_WINDOWS integrations need more)
 FLOOR_BLOCKS = 64
-#: floor blocks demodulated through the whole fit, for the harmonics and the residual
+#: floor blocks demodulated through the whole fit, for the harmonics
 HARMONIC_BLOCKS = 8
 #: fewest integration windows from which the integrated covariance is taken
 MIN_WINDOWS = 8
@@ -71,8 +71,6 @@ class FloorAt:
         for the harmonics, from ``HARMONIC_BLOCKS`` blocks taken as independent.
     cov_mean : ndarray, complex, shape (C, C)
         Covariance of the fundamentals' mean over ``n`` successive blocks.
-    residual_var : ndarray, shape (C,)
-        Mean square of the block fit's residual per sample (unit squared).
     blocks : int
         Floor blocks used (complex degrees of freedom of ``cov_block``).
     noisy : bool
@@ -94,7 +92,6 @@ class FloorAt:
     cov_block: np.ndarray
     u_mean: np.ndarray
     cov_mean: np.ndarray
-    residual_var: np.ndarray
     blocks: int
     windows: int
     noisy: bool = True
@@ -197,26 +194,24 @@ class NoiseFloor:
                 windows = 0
         else:
             windows = 0
-        # harmonics and the residual from the last few blocks, through the whole fit
+        # the harmonics from the last few blocks, through the whole fit (distinct channels)
         kh = min(k, HARMONIC_BLOCKS)
-        tail = np.zeros((c, kh, n))
-        for i in range(c):
-            if self.source[i] >= 0:
-                tail[i] = self.record[i, self.samples - kh * n:].reshape(kh, n)
-        full = dem.blocks(tail, (dem.step * np.arange(k - kh, k)) % (2.0 * np.pi))
+        u = np.zeros((c, dem.h))
+        if d:
+            tail = np.ascontiguousarray(self.record[self._rows, self.samples - kh * n:])
+            full = dem.blocks(tail.reshape(d, kh, n),
+                              (dem.step * np.arange(k - kh, k)) % (2.0 * np.pi))
+            ud = np.sqrt(np.mean(np.abs(full.z) ** 2, axis=0))          # (D, H)
+            u[self.source >= 0] = ud[self.source[self.source >= 0]]
         cov = self._expand(cov)
         cov_mean = self._expand(cov_mean)
-        u = np.sqrt(np.mean(np.abs(full.z) ** 2, axis=0))
         u[:, 0] = np.sqrt(np.real(np.diag(cov)))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            var = (np.mean(full.residual_ss, axis=0) / full.dof if full.dof > 0
-                   else np.full(c, np.nan))
         u_mean = u / np.sqrt(nb)
         u_mean[:, 0] = np.sqrt(np.maximum(np.real(np.diag(cov_mean)), 0.0))
         leak_var = np.zeros(c)
         leak_var[self.source >= 0] = leak_var_d[self.source[self.source >= 0]]
         return FloorAt(u_block=u, cov_block=cov, u_mean=u_mean, cov_mean=cov_mean,
-                       residual_var=var, blocks=k, windows=windows, noisy=bool(d),
+                       blocks=k, windows=windows, noisy=bool(d),
                        leak_var=leak_var, dof=dof)
 
     def summary(self) -> dict:

@@ -29,6 +29,7 @@ absent on the simulators):
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Callable, Protocol, Sequence
 
@@ -39,7 +40,7 @@ from sinelab.data.frf import FRFPoint, ResponseSpec
 from sinelab.instruments.base import Instrument
 
 from . import steady
-from .demod import BlockEstimate, Demodulator, combine
+from .demod import Demodulator, combine
 from .noise_floor import NoiseFloor
 from .plan import PointPlan, SweepPlan, floor_samples, ramp_blocks_for
 from .uncertainty import point_uncertainty, residual_uncertainty
@@ -199,10 +200,12 @@ class Engine:
         lag_phase = 2.0 * np.pi * p.frequency_hz / fs * self.record_delay
         floor = self.floor.at(dem, nb) if self.floor is not None else None
         zeros = np.zeros(len(self.channels))
-        z_rows: list[np.ndarray] = []   # per block (C, H)
+        c = len(self.channels)
+        filt = dem.check_filter()
+        z_rows: list[np.ndarray] = []      # per block (C,): the fundamental, for the check
+        dc_rows: list[np.ndarray] = []     # per block (C,): the DC, for the drift rule
         phase_rows: list[float] = []       # per block: the excitation phase it starts at
-        dc_rows: list[np.ndarray] = []
-        ss_rows: list[np.ndarray] = []
+        tail: deque = deque(maxlen=max(nb, 2))   # the last blocks' records (integration)
         if lag:
             # the blocks whose record answers the previous point: played on their own,
             # their flags (a clipped tail of the previous point) are not this point's, but
@@ -217,7 +220,8 @@ class Engine:
         verdict = None
         failing = 0
         while True:
-            # play `chunk` blocks in one call and demodulate them together
+            # play `chunk` blocks in one call; the check needs only each block's
+            # fundamental and DC (three filters), the integrated blocks are kept whole
             phases = (self.theta + dem.step * np.arange(chunk)) % (2.0 * np.pi)
             rec = self._play(plan.excitation_channel, dem.excitation_blocks(p.amplitude, phases))
             self.theta = (self.theta + dem.step * chunk) % (2.0 * np.pi)
@@ -225,13 +229,15 @@ class Engine:
                 if v:
                     flags[k] = True
             data = rec.matrix if rec.matrix is not None else np.stack(
-                [rec.data[c] for c in self.channels])
-            data = data.reshape(len(self.channels), chunk, p.block_samples)
-            est = dem.blocks(data, phases - lag_phase if self.record_delay else phases)
-            phase_rows.extend(phases - lag_phase if self.record_delay else phases)
-            z_rows.extend(est.z)
-            dc_rows.extend(est.dc)
-            ss_rows.extend(est.residual_ss)
+                [rec.data[ch] for ch in self.channels])
+            data = data.reshape(c, chunk, p.block_samples)
+            ref = phases - lag_phase if self.record_delay else phases
+            proj = (data.reshape(c * chunk, p.block_samples) @ filt).reshape(c, chunk, 3)
+            z_rows.extend(((proj[..., 0] + 1j * proj[..., 1]) * np.exp(-1j * ref)).T)
+            dc_rows.extend(proj[..., 2].T)
+            phase_rows.extend(ref)
+            for b in range(max(0, chunk - tail.maxlen), chunk):
+                tail.append((data[:, b], ref[b]))
             m = len(z_rows)
             # no floor: no noise is known, and the check takes a white residual for noise
             u_block = floor.u_block[:, 0] if floor is not None else zeros
@@ -239,7 +245,7 @@ class Engine:
             # (delay lines, feedthrough): leave it out of the transient fit; the check
             # looks at the last `steady.HISTORY` blocks at most
             first = max(1, m - max(nb, steady.HISTORY))
-            history = np.stack([z[:, 0] for z in z_rows[first:]])
+            history = np.stack(z_rows[first:])
             final = m + lag >= last
             leak = steady.drift_leaks(np.stack(dc_rows[first:]), dem.drift_leak(),
                                       np.asarray(phase_rows[first:]))
@@ -252,6 +258,8 @@ class Engine:
             # (starting with the one that failed last); the stored verdict judges all
             verdict = steady.check(history, nb, u_block, tol, first=failing, full=final,
                                    **ring)
+            if verdict.settled and p.harmonics_valid > 1:
+                verdict = self._harmonics_still(verdict, dem, tail, floor, tol)
             if verdict.settled or final:
                 break
             failing = verdict.failing
@@ -259,18 +267,16 @@ class Engine:
             # the blocks it has had (so it settles at most 6 % later than it could)
             chunk = max(1, min(max(verdict.wait, m // BACKOFF), last - (m + lag)))
         settle = m + lag - nb
-        ests = BlockEstimate(z=np.stack(z_rows[-nb:]), dc=np.stack(dc_rows[-nb:]),
-                             residual_ss=np.stack(ss_rows[-nb:]), dof=est.dof,
-                             unit_u=est.unit_u)
+        # the integrated blocks through the whole fit: harmonics, DC, residual
+        kept = list(tail)[-nb:]
+        ests = dem.blocks(np.stack([d for d, _ in kept], axis=1),
+                          np.array([r for _, r in kept]))
         pe = combine(ests)
         if floor is not None:
             unc = point_uncertainty(ests.z, pe.z, floor, verdict.residual, verdict.dof, tol)
-            u_all, cov, excess = unc.u, unc.cov, unc.excess
-            u_floor = unc.u_floor
         else:
             unc = residual_uncertainty(ests.z, pe.z, verdict.residual, verdict.dof)
-            u_all, cov, excess = unc.u, unc.cov, unc.excess
-            u_floor = unc.u_floor
+        u_all, cov, excess, u_floor = unc.u, unc.cov, unc.excess, unc.u_floor
 
         n_orders = plan.integration.harmonics + 1
         pad = n_orders - p.harmonics_valid
@@ -301,6 +307,36 @@ class Engine:
             settle_blocks=settle, flags=flags, covariance=cov,
             noise_floor={c: float(u_floor[i]) for i, c in enumerate(self.channels)},
             reason=verdict.reason)
+
+    @staticmethod
+    def _harmonics_still(verdict, dem, tail, floor, tol):
+        """The verdict, unsettled (``"harmonics"``) when the harmonics still move.
+
+        A mode ringing near a harmonic of the excitation (a lightly damped mode at twice
+        the frequency) goes into that harmonic's coefficient and barely shows in the
+        fundamental's estimates, into which it still leaks: about as much, per block, as
+        it turns or decays the harmonic's estimate. So the harmonics' change per block,
+        summed over orders, between the oldest and the newest integrated block must stay
+        within the tolerance of the fundamental plus ``K_CONFIRM`` times its noise (the
+        floor's). Distortion, periodic in the excitation, does not move them.
+        """
+        if len(tail) < 2:
+            return verdict
+        (d0, r0), (d1, r1) = tail[0], tail[-1]
+        z = dem.blocks(np.stack((d0, d1), axis=1), np.array([r0, r1])).z   # (2, C, H)
+        gap = len(tail) - 1
+        motion = np.sum(np.abs(z[1, :, 1:] - z[0, :, 1:]), axis=1) / gap
+        if floor is not None:
+            noise = steady.K_CONFIRM * np.sqrt(2.0 * np.sum(floor.u_block[:, 1:] ** 2,
+                                                              axis=1)) / gap
+        else:
+            noise = 0.0
+        scale = np.abs(np.mean([z[1, :, 0], z[0, :, 0]], axis=0))
+        bad = motion > tol * scale + noise + steady.ROUNDOFF * scale
+        if not np.any(bad):
+            return verdict
+        return replace(verdict, settled=False, reason="harmonics",
+                       failing=int(np.flatnonzero(bad)[0]))
 
     def _measure_valid(self, plan: SweepPlan, p: PointPlan) -> FRFPoint:
         """:meth:`measure_point`, again while a repeat flag invalidates the record."""

@@ -130,8 +130,10 @@ class Verdict:
         threshold is estimated), ``"unexplained"`` (the estimates move more than a
         transient model and the noise floor explain), ``"uncertain"`` (the transient
         cannot be shown to be below the threshold through the noise), ``"moving"`` (the
-        integrated mean differs from the one before it) or ``"drift"`` (a slow drift
-        through the blocks leaks into them by more than the tolerance, see `drifting`).
+        integrated mean differs from the one before it), ``"drift"`` (a slow drift
+        through the blocks leaks into them by more than the tolerance, see `drifting`) or
+        ``"harmonics"`` (the harmonics' estimates still move: a mode ringing near a
+        harmonic, see the engine's ``_harmonics_still``).
     residual : ndarray, complex, shape (W, C)
         Every channel's estimates minus its chosen model's steady value and decaying
         transient (noise, and any persistent oscillation).

@@ -58,7 +58,7 @@ def test_white_noise_gives_the_fits_own_uncertainty():
     np.testing.assert_allclose(fl.u_block[:, 0], expect, rtol=0.31)
     assert abs(fl.cov_block[0, 1]) < 0.31 * expect ** 2
     np.testing.assert_allclose(fl.cov_mean, fl.cov_block / 10)   # agreed: independent
-    assert fl.windows == fl.blocks - 10 + 1
+    assert fl.windows == 0 and fl.dof == fl.blocks   # the windows agreed: blocks used
 
 
 def test_coloured_noise_cancels_between_blocks_as_the_floor_says():
