@@ -122,19 +122,9 @@ def part_fixed(n_systems: int, seed: int):
               f"least {min(ratios):.1f} over {len(ratios)} systems")
 
 
-def _drive_truth(cfg_instrument, plan, responses):
-    from sinelab.identify.predict import predict_plan
-    from sinelab.instruments import open_instrument
-
-    with open_instrument(cfg_instrument) as inst:
-        points, _ = predict_plan(inst, plan, responses)
-    return {r.name: np.array([p.response[r.name] for p in points]) for r in responses}
-
-
 def part_linear():
     from sinelab.data import shipped_path
     from sinelab.instruments import open_instrument
-    from sinelab.instruments.models import TransferFunction
     from sinelab.sweep.config import load_config
 
     for name, overrides in (("demo.toml", {"noise_rms": 0.0}), ("resonance.toml", {}),
@@ -149,15 +139,7 @@ def part_linear():
         pts = sink.points
         flagged = np.array([any(p.flags.values()) for p in pts])
         settled = np.array([p.settled for p in pts])
-        if inst.kind == "sim:lti":
-            truth = {"H": TransferFunction(tuple(inst_cfg["numerator"]),
-                                           tuple(inst_cfg["denominator"]),
-                                           float(inst_cfg.get("delay_s", 0.0))
-                                           ).discretise(cfg.sample_rate_hz).freqresp(
-                                               plan.frequency_hz)}
-        else:
-            truth = _drive_truth(inst_cfg, plan, cfg.responses)
-        for r, ref in truth.items():
+        for r, ref in sf.shipped_truth(cfg, inst_cfg, plan).items():
             h = np.array([p.response[r] for p in pts])
             good = np.abs(h / ref - 1) <= 3 * cfg.settling.tolerance
             print(f"   {name} {r}: {int(good.sum())}/{len(pts)} within 3 x tol; of those "

@@ -58,9 +58,11 @@ class _Progress:
     def __init__(self, plans, quiet: bool = False):
         self.quiet = quiet
         self.total = sum(len(p.points) for p in plans)
-        self.est_total = sum(p.point_time_s(q) for p in plans for q in p.points)
+        # the noise floor recorded before the first point counts in the time
+        self.floor_s = sum(p.floor_samples / p.sample_rate_hz for p in plans)
+        self.est_total = sum(p.point_time_s(q) for p in plans for q in p.points) + self.floor_s
         self.done = 0
-        self.est_done = 0.0
+        self.est_done = self.floor_s
         self.t0 = time.perf_counter()
         self.last = 0.0
         self.tty = sys.stderr.isatty()
@@ -92,8 +94,15 @@ def _measure(cfg, output, *, append=False, force=False, quiet=False):
 
     plans = cfg.plans()
     progress = _Progress(plans, quiet)
+
+    def started():
+        if progress.floor_s and not quiet:
+            click.echo(f"{cfg.name}: recording the noise floor first "
+                       f"({_fmt_s(progress.floor_s)} with the excitation at zero)", err=True)
+
     try:
-        stats = run_config(cfg, output, append=append, overwrite=force, progress=progress)
+        stats = run_config(cfg, output, append=append, overwrite=force, progress=progress,
+                           on_start=started)
     except KeyboardInterrupt:
         kept = ""
         try:

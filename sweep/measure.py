@@ -39,7 +39,7 @@ REPEATS_EXTRA = (("repeats", "i8", "1"),)
 
 
 def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: bool = False,
-               progress: ProgressFn | None = None) -> RunStats:
+               progress: ProgressFn | None = None, on_start=None) -> RunStats:
     """Measure every sweep of ``cfg`` and write it to ``output``.
 
     Parameters
@@ -51,6 +51,9 @@ def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: boo
         been validated).
     progress : callable, optional
         Called after every point (see :data:`sinelab.sweep.scheduler.ProgressFn`).
+    on_start : callable, optional
+        Called once everything is validated and the file is open, just before the
+        instrument plays anything (the CLI says then that the noise floor comes first).
 
     Returns
     -------
@@ -83,4 +86,6 @@ def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: boo
         }
         with Store(output, mode) as store:
             sink = StoreSink(store, layout, attrs)
+            if on_start is not None:
+                on_start()
             return Engine(inst, cfg.responses, progress).run(plans, sink)

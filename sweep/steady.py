@@ -11,12 +11,20 @@ fitted, per channel, by
     z_j = z_inf + sum_i c_i lambda_i^j + noise,
 
 in two stages (Prony's method): the ``lambda_i`` from a linear recursion fitted to the
-differences ``z_j - z_{j-1}`` (``p`` = 0, 2, 4 or 6 poles, least squares, minimum norm),
-then ``z_inf`` and the ``c_i`` by linear least squares over the window. The transient left
-in the integrated mean (the last ``n_integration`` blocks) is ``T = mean_j sum_i c_i
-lambda_i^j``; its noise ``sigma_T`` follows from the least-squares weights and the noise of
-one block estimate. Poles on or outside the unit circle (a persistent oscillation of the
-estimates, as a nonlinear loop can show) are part of the steady state, not of ``T``.
+values with a constant (``p`` = 0, 2, 4 or 6 poles, least squares, minimum norm; on the
+values a slow component keeps the weight differences would take from it), then ``z_inf``
+and the ``c_i`` by linear least squares over the window. The transient left in the
+integrated mean (the last ``n_integration`` blocks) is ``T = mean_j sum_i c_i lambda_i^j``;
+its noise ``sigma_T`` follows from the least-squares weights and the noise of one block
+estimate. A pole on or outside the unit circle (a persistent oscillation of the estimates,
+as a nonlinear loop can show) counts in ``T`` with what the integration leaves of it; for
+a nonlinear instrument its oscillation is scatter too (it stays in the residual).
+
+Two windows: the last 33 estimates first (they resolve a slow component that a shorter
+window trades for its steady value, and average the noise), then the last 17 (fewer poles
+for the transients they hold), but only where what the 33 leave unexplained lies before
+the 17: where it reaches into them, a short model that calls itself adequate has only
+absorbed a slow component.
 
 Noise from the floor, not from the residual. The noise of one block estimate comes from
 the run's noise floor at the point's frequency (:mod:`sinelab.sweep.noise_floor`), not
@@ -38,17 +46,23 @@ unsettled when ``max_s`` is used up. This is what "successive estimates agree" h
 for lightly damped systems: successive blocks can agree to 1e-4 while the estimate is
 still 1e-2 away from its steady value.
 
-Two more tests guard what a model cannot see: the integrated mean must not differ from the
-mean of the blocks before it (`_mean_moves`: where the noise hides a model's poles, the
-mean of the next window moves anyway), and no slow drift through the blocks may leak into
-them by more than the tolerance (`drifting`: a mode far below the excitation frequency
-ringing, or a lag decaying, is a slope through a short block that the fit turns partly
-into the fundamental, nearly the same in every block, so a model of the estimates absorbs
-it into the steady value; `drift_leaks` measures that leak in every block from how the
-blocks' constants move).
+More tests guard what a model of the estimates cannot see: the integrated mean must not
+differ from the mean of the blocks before it (`_mean_moves`: where the noise hides a
+model's poles, the mean of the next window moves anyway); no slow drift through the blocks
+may leak into them by more than the tolerance (`drifting`: a mode far below the excitation
+frequency ringing, or a lag decaying, is a slope through a short block that the fit turns
+partly into the fundamental, nearly the same in every block, so a model absorbs it into
+the steady value; `drift_leaks` measures that leak in every block from how the blocks'
+constants move); and the engine holds a point whose harmonics still move (a mode ringing
+near a harmonic).
 
-The check runs after every block of a point, so it is compiled (numba): about 10-50 us a
-call, against 3 ms for the same in numpy.
+Grown noise. A nonlinear instrument's noise under the excitation can exceed its floor at
+rest (a dead zone the excitation opens passes it). With ``noise_grows``, a model whose
+residual is above the floor but white (Ljung-Box) and without drift is adequate at that
+residual's level, and the thresholds grow with it.
+
+The check runs after every block of a point, so it is compiled (numba): tens of
+microseconds a channel, against milliseconds in numpy.
 """
 
 from __future__ import annotations

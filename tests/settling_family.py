@@ -234,10 +234,27 @@ def block_seconds(plan, blocks: np.ndarray) -> float:
                      for b, p in zip(blocks, plan.points)) / plan.sample_rate_hz)
 
 
+def shipped_truth(cfg, inst_cfg, plan) -> dict:
+    """The exact response of every response of a shipped linear sweep at its plan's
+    points: the exact discrete response (sim:lti), or the loop's exact discrete model
+    (the drive's linear limits, through its prediction: the dead zone is linear there)."""
+    from sinelab.identify.predict import predict_plan
+    from sinelab.instruments import open_instrument
+    from sinelab.instruments.models import TransferFunction
+
+    if inst_cfg["kind"] == "sim:lti":
+        tf = TransferFunction(tuple(inst_cfg["numerator"]), tuple(inst_cfg["denominator"]),
+                              float(inst_cfg.get("delay_s", 0.0)))
+        return {"H": tf.discretise(cfg.sample_rate_hz).freqresp(plan.frequency_hz)}
+    with open_instrument(inst_cfg) as inst:
+        pred, _ = predict_plan(inst, plan, cfg.responses)
+    return {r.name: np.array([p.response[r.name] for p in pred]) for r in cfg.responses}
+
+
 def fixed_plans(periods: float, **kw):
     return plans_for(mode="fixed", periods=periods, **kw)
 
 
 __all__ = ["FS", "random_system", "family", "sweep", "replay", "oracle", "Run",
            "plans_for", "fixed_plans", "block_seconds", "noise_for", "twin_responses",
-           "first_staying_within", "TwinEngine", "ListSink"]
+           "first_staying_within", "TwinEngine", "ListSink", "shipped_truth"]

@@ -22,9 +22,7 @@ import pytest
 import settling_family as sf
 from sinelab.data import shipped_path
 from sinelab.data.frf import COVERAGE_95
-from sinelab.identify.predict import predict_plan
 from sinelab.instruments import open_instrument
-from sinelab.instruments.models import TransferFunction
 from sinelab.sweep.config import config_from_table, load_config
 from sinelab.sweep.scheduler import Engine
 
@@ -95,21 +93,10 @@ def _shipped_points(name, **instrument):
     ("demo.toml", {"noise_rms": 0.0}), ("resonance.toml", {}),
     ("cd-linear-low.toml", {}), ("cd-linear-high.toml", {})])
 def test_noise_free_shipped_sweeps_flag_at_most_2_percent_of_good_points(name, instrument):
-    """Truth: the exact discrete response (sim:lti) or the loop's exact discrete model
-    (the drive's linear limits, through its prediction: the dead zone is linear there)."""
+    """Truth: `settling_family.shipped_truth`, the exact discrete response of each."""
     cfg, inst_cfg, plan, pts = _shipped_points(name, **instrument)
     flagged = np.array([any(p.flags.values()) or not p.settled for p in pts])
-    if inst_cfg["kind"] == "sim:lti":
-        truth = {"H": TransferFunction(tuple(inst_cfg["numerator"]),
-                                       tuple(inst_cfg["denominator"]),
-                                       float(inst_cfg.get("delay_s", 0.0))
-                                       ).discretise(cfg.sample_rate_hz).freqresp(
-                                           plan.frequency_hz)}
-    else:
-        with open_instrument(inst_cfg) as inst:
-            pred, _ = predict_plan(inst, plan, cfg.responses)
-        truth = {r.name: np.array([p.response[r.name] for p in pred]) for r in cfg.responses}
-    for r, ref in truth.items():
+    for r, ref in sf.shipped_truth(cfg, inst_cfg, plan).items():
         h = np.array([p.response[r] for p in pts])
         good = np.abs(h / ref - 1) <= 3 * cfg.settling.tolerance
         assert good.sum() >= 0.9 * len(pts), (r, good.sum())
