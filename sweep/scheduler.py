@@ -250,7 +250,12 @@ class Engine:
             leak = steady.drift_leaks(np.stack(dc_rows[first:]), dem.drift_leak(),
                                       np.asarray(phase_rows[first:]))
             if floor is not None:
-                ring = dict(leak=leak, leak_var=floor.leak_var, u_mean=floor.u_mean[:, 0],
+                leak_var = floor.leak_var
+                if self.noise_grows and floor.noisy:
+                    # a nonlinear loop's noise under the excitation can exceed the floor
+                    # (a dead zone's output is silent at rest): the leak's own scatter
+                    leak_var = np.maximum(leak_var, np.var(leak, axis=0) / nb)
+                ring = dict(leak=leak, leak_var=leak_var, u_mean=floor.u_mean[:, 0],
                             noise_grows=self.noise_grows, linear=not self.noise_grows)
             else:
                 ring = dict(leak=leak, leak_var=zeros, u_mean=zeros, noise_grows=True)
@@ -259,7 +264,9 @@ class Engine:
             verdict = steady.check(history, nb, u_block, tol, first=failing, full=final,
                                    **ring)
             if verdict.settled and p.harmonics_valid > 1:
-                verdict = self._harmonics_still(verdict, dem, tail, floor, tol)
+                verdict = self._harmonics_still(
+                    verdict, dem, tail, floor, tol,
+                    grown=self.noise_grows and (floor is None or floor.noisy))
             if verdict.settled or final:
                 break
             failing = verdict.failing
@@ -309,7 +316,7 @@ class Engine:
             reason=verdict.reason)
 
     @staticmethod
-    def _harmonics_still(verdict, dem, tail, floor, tol):
+    def _harmonics_still(verdict, dem, tail, floor, tol, grown=False):
         """The verdict, unsettled (``"harmonics"``) when the harmonics still move.
 
         A mode ringing near a harmonic of the excitation (a lightly damped mode at twice
@@ -318,20 +325,33 @@ class Engine:
         it turns or decays the harmonic's estimate. So the harmonics' change per block,
         summed over orders, between the oldest and the newest integrated block must stay
         within the tolerance of the fundamental plus ``K_CONFIRM`` times its noise (the
-        floor's). Distortion, periodic in the excitation, does not move them.
+        floor's). Distortion, periodic in the excitation, does not move them. Where the
+        noise may have grown under the excitation (``grown``: a nonlinear loop), the change
+        is that between the means of the older and newer halves of the integrated blocks,
+        and its noise their own scatter.
         """
         if len(tail) < 2:
             return verdict
-        (d0, r0), (d1, r1) = tail[0], tail[-1]
-        z = dem.blocks(np.stack((d0, d1), axis=1), np.array([r0, r1])).z   # (2, C, H)
-        gap = len(tail) - 1
-        motion = np.sum(np.abs(z[1, :, 1:] - z[0, :, 1:]), axis=1) / gap
-        if floor is not None:
-            noise = steady.K_CONFIRM * np.sqrt(2.0 * np.sum(floor.u_block[:, 1:] ** 2,
-                                                              axis=1)) / gap
+        if grown and len(tail) >= 4:
+            z = dem.blocks(np.stack([d for d, _ in tail], axis=1),
+                           np.array([r for _, r in tail])).z                # (B, C, H)
+            b = z.shape[0]
+            h = b // 2
+            older, newer = z[:h, :, 1:], z[b - h:, :, 1:]
+            gap = b - h
+            motion = np.sum(np.abs(newer.mean(axis=0) - older.mean(axis=0)), axis=1) / gap
+            var = (np.var(older, axis=0) + np.var(newer, axis=0)) / (h - 1 if h > 1 else 1)
+            noise = steady.K_CONFIRM * np.sqrt(np.sum(var, axis=1)) / gap
+            scale = np.abs(z[:, :, 0].mean(axis=0))
         else:
-            noise = 0.0
-        scale = np.abs(np.mean([z[1, :, 0], z[0, :, 0]], axis=0))
+            (d0, r0), (d1, r1) = tail[0], tail[-1]
+            z = dem.blocks(np.stack((d0, d1), axis=1), np.array([r0, r1])).z  # (2, C, H)
+            gap = len(tail) - 1
+            motion = np.sum(np.abs(z[1, :, 1:] - z[0, :, 1:]), axis=1) / gap
+            noise = (steady.K_CONFIRM * np.sqrt(2.0 * np.sum(floor.u_block[:, 1:] ** 2,
+                                                              axis=1)) / gap
+                     if floor is not None else 0.0)
+            scale = np.abs(np.mean([z[1, :, 0], z[0, :, 0]], axis=0))
         bad = motion > tol * scale + noise + steady.ROUNDOFF * scale
         if not np.any(bad):
             return verdict

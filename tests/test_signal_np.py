@@ -9,7 +9,6 @@ import pytest
 import scipy.signal as ss
 from sinelab.instruments import signal_np as sn
 
-RNG = np.random.default_rng(20261215)
 
 
 def _stable_tf(order: int, zeros: int, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -34,7 +33,7 @@ CASES = [(o, z) for o in range(1, 7) for z in range(o + 1)]
 
 @pytest.mark.parametrize("order,zeros", CASES)
 def test_state_space_round_trip_equals_scipy(order, zeros):
-    num, den = _stable_tf(order, zeros, RNG)
+    num, den = _stable_tf(order, zeros, np.random.default_rng([1, order, zeros]))
     mine, ref = sn.tf2ss(num, den), ss.tf2ss(num, den)
     for m, r in zip(mine, ref):
         np.testing.assert_allclose(m, r, rtol=1e-13, atol=0)
@@ -48,7 +47,7 @@ def test_state_space_round_trip_equals_scipy(order, zeros):
 
 @pytest.mark.parametrize("order,zeros", CASES)
 def test_tustin_sections_equal_scipy(order, zeros):
-    num, den = _stable_tf(order, zeros, RNG)
+    num, den = _stable_tf(order, zeros, np.random.default_rng([2, order, zeros]))
     fs = 50_000.0
     z, p, k = sn.tf2zpk(num, den)
     zr, pr, kr = ss.tf2zpk(num, den)
@@ -84,13 +83,15 @@ def test_expm_equals_scipy(norm):
     discretised responses themselves are checked to 1e-9 in test_lti."""
     from scipy.linalg import expm
 
+    # a generator of this case's own: the matrices do not depend on the tests run before
+    rng = np.random.default_rng([20261215, int(norm * 1e6)])
     for n in (1, 2, 5, 9):
-        m = RNG.standard_normal((n, n))
+        m = rng.standard_normal((n, n))
         m *= norm / np.max(np.sum(np.abs(m), axis=0))
         ref = expm(m)
         tol = 1e-13 * n * max(1.0, np.max(np.abs(ref))) * max(1.0, norm)
         np.testing.assert_allclose(sn.expm(m), ref, rtol=0, atol=tol)
-    a, b, _, _ = ss.tf2ss(*_stable_tf(6, 2, RNG))
+    a, b, _, _ = ss.tf2ss(*_stable_tf(6, 2, rng))
     aug = np.zeros((7, 7))
     aug[:6, :6], aug[:6, 6] = a / 50_000.0, b[:, 0] / 50_000.0
     for step in (1.0, 10.0):
