@@ -1,0 +1,52 @@
+"""Fingerprints of the sweeps of shipped configs: run before and after a speed change, which
+must leave every stored value as it was (bit for bit).
+
+    python bench/hashes.py
+
+Measures demo, resonance, cd-nominal-3mN and cd-linear-low into a temporary folder and
+prints one sha256 (first 16 hex digits) per sweep over every dataset of its group (names
+and bytes; strings as fixed-width bytes). The runs are deterministic (seeded simulators).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tempfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from sinelab.data import shipped_path
+from sinelab.sweep.config import load_config
+from sinelab.sweep.measure import run_config
+
+CONFIGS = ("demo.toml", "resonance.toml", "cd-nominal-3mN.toml", "cd-linear-low.toml")
+
+
+def fingerprint(path: Path) -> str:
+    h = hashlib.sha256()
+    with h5py.File(path, "r") as f:
+        g = f["sweeps"][list(f["sweeps"])[0]]
+
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                v = obj[()]
+                h.update(name.encode())
+                h.update(v.astype("S32").tobytes() if v.dtype.kind == "O"
+                         else np.ascontiguousarray(v).tobytes())
+
+        g.visititems(visit)
+    return h.hexdigest()[:16]
+
+
+def main():
+    folder = Path(tempfile.mkdtemp())
+    for name in CONFIGS:
+        out = folder / f"{name}.h5"
+        run_config(load_config(shipped_path(f"examples/{name}")), out)
+        print(f"{name:<22} {fingerprint(out)}")
+
+
+if __name__ == "__main__":
+    main()
