@@ -139,3 +139,46 @@ def test_in_loop_ratios_are_covered_at_their_stated_confidence(name):
         # a standard uncertainty: E|dR|^2 / u^2 near 1 (0.7 .. 1.4 for 200 points whose u
         # is itself estimated)
         assert 0.7 < np.mean(q ** 2) < 1.4, (r.name, np.mean(q ** 2))
+
+
+def test_the_issues_four_mode_plant_claims_no_false_settled_point(tmp_path):
+    """The case of issue 15, as a user would run it: a noise-free four-mode sim:lti at
+    20 kHz (35 Hz, zeta 0.004, time constant 1.1 s, down to 3.4 kHz), 70 points 8 Hz - 6 kHz,
+    adaptive, tolerance 1e-4. Before, three points above 4.5 kHz were 'settled' up to 25x
+    the tolerance off while the 35 Hz mode still rang. Truth: scipy's ZOH discretisation
+    of the same polynomial, evaluated with freqz; tolerance 3 x 1e-4."""
+    from scipy import signal
+
+    from sinelab.data.store import read_sweep
+    from sinelab.sweep.measure import run_config
+
+    fs = 20000.0
+    sections = [signal.TransferFunction([(2 * np.pi * f) ** 2],
+                                        [1, 2 * z * 2 * np.pi * f, (2 * np.pi * f) ** 2])
+                for f, z in ((35, 0.004), (260, 0.01), (1100, 0.015), (3400, 0.03))]
+    num, den = np.zeros(1), np.ones(1)
+    for i, s in enumerate(sections):
+        rest = np.ones(1)
+        for j, o in enumerate(sections):
+            if j != i:
+                rest = np.polymul(rest, o.den)
+        num = np.polyadd(num, np.polymul(s.num, rest))
+        den = np.polymul(den, s.den)
+    cfg = config_from_table({
+        "name": "four", "instrument": {"kind": "sim:lti", "sample_rate_hz": fs,
+                                       "numerator": num.tolist(), "denominator": den.tolist()},
+        "excitation": {"channel": "x", "amplitude": 1.0},
+        "frequencies": {"start_hz": 8.0, "stop_hz": 6000.0, "points": 70},
+        "settling": {"mode": "adaptive", "tolerance": TOL, "max_s": 20.0},
+        "responses": {"H": "y/x"}})
+    out = tmp_path / "four.h5"
+    run_config(cfg, out)
+    ds = read_sweep(out)
+    bz, az, _ = signal.cont2discrete((num, den), 1 / fs, method="zoh")
+    _, truth = signal.freqz(bz.ravel(), az, worN=ds.frequency_hz, fs=fs)
+    err = np.abs(ds.response("H").value - truth) / np.abs(truth)
+    settled = ds.diagnostics["settled"]
+    assert settled.mean() >= 0.9, settled.mean()
+    assert np.all(err[settled] <= 3 * TOL), (ds.frequency_hz[settled & (err > 3 * TOL)],
+                                            err[settled].max())
+    assert not ds.diagnostics["excess_scatter"][err <= 3 * TOL].any()
