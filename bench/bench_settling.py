@@ -34,6 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import settling_family as sf  # noqa: E402
+from sinks import ListSink  # noqa: E402
 
 TOL = 1e-4
 LEVELS = (0.0, 1e-5, 1e-3)
@@ -134,9 +135,9 @@ def part_linear():
         (plan,) = cfg.plans()
         inst = open_instrument(inst_cfg)
         eng = sf.TwinEngine(inst, cfg.responses)
-        sink = sf.ListSink()
+        sink = ListSink()
         eng.run([plan], sink)
-        pts = sink.points
+        pts = sink.only()
         flagged = np.array([any(p.flags.values()) for p in pts])
         settled = np.array([p.settled for p in pts])
         for r, ref in sf.shipped_truth(cfg, inst_cfg, plan).items():
@@ -155,10 +156,10 @@ def part_coverage():
 
     def fixed_run(cfg, inst_cfg):
         (plan,) = cfg.plans()
-        sink = sf.ListSink()
+        sink = ListSink()
         with open_instrument(inst_cfg) as inst:
             Engine(inst, cfg.responses).run([plan], sink)
-        return sink.points
+        return sink.only()
 
     cases = []
     lti = {"name": "noisy", "instrument": {"kind": "sim:lti", "sample_rate_hz": 10000.0,
@@ -205,12 +206,13 @@ def part_drive():
                            integration=Integration(periods=20, harmonics=4))
         inst = open_instrument({"kind": "sim:cd-drive", **cfg})
         eng = sf.TwinEngine(inst, resp)
-        sink = sf.ListSink()
+        sink = ListSink()
         eng.run(plans, sink)
+        pts = sink.only()
         run = sf.Run(system=None, plan=plans[0], noise_rms=0.0, frequency_hz=None, h=None,
                      u=None, truth=None, settled=None, transient=None, flagged=None,
-                     settle_blocks=np.array([p.settle_blocks for p in sink.points]),
-                     signal_s=0.0, starts=eng.starts, points=sink.points)
+                     settle_blocks=np.array([p.settle_blocks for p in pts]),
+                     signal_s=0.0, starts=eng.starts, points=pts)
         orc = []
         worst = 0.0
         for k, p in enumerate(plans[0].points):
@@ -220,7 +222,7 @@ def part_drive():
             z = sf.twin_responses(run, k, p.settle_blocks_max + p.integration_blocks, resp)
             orc.append(max(sf.first_staying_within(z[:, j], ref[j], p, TOL)
                            for j in range(len(resp))))
-            worst = max(worst, max(abs(sink.points[k].response[r.name] / ref[j] - 1)
+            worst = max(worst, max(abs(pts[k].response[r.name] / ref[j] - 1)
                                    for j, r in enumerate(resp)))
         orc = np.minimum(orc, [p.settle_blocks_max for p in plans[0].points])
         t_a = sf.block_seconds(plans[0], run.settle_blocks)

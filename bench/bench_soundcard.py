@@ -42,7 +42,7 @@ def sweep_once(freewheel: bool, points: int = 100, settle_min_s: float = 0.03):
                                          tolerance=1e-5, max_s=1.0),
                        integration=Integration(periods=20, min_s=0.02, harmonics=3))
 
-    from test_engine import ListSink
+    from sinks import ListSink
 
     sink = ListSink()
     t0 = time.perf_counter()

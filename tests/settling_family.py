@@ -33,6 +33,7 @@ from sinelab.instruments.models import ModalSystem, Mode
 from sinelab.sweep.demod import Demodulator
 from sinelab.sweep.plan import Integration, Settling, frequency_grid, make_plans
 from sinelab.sweep.scheduler import Engine
+from sinks import ListSink
 
 FS = 20_000.0
 #: modes between these frequencies: three decades
@@ -82,20 +83,6 @@ class TwinEngine(Engine):
     def measure_point(self, plan, p):
         self.starts.append((copy.deepcopy(self.instrument), self.theta))
         return super().measure_point(plan, p)
-
-
-class ListSink:
-    def __init__(self):
-        self.points = []
-
-    def begin(self, plan):
-        pass
-
-    def point(self, plan, point):
-        self.points.append(point)
-
-    def end(self, plan, status):
-        pass
 
 
 @dataclass
@@ -151,7 +138,7 @@ def sweep(system: ModalSystem, *, noise_level: float = 0.0, seed: int = 0, plans
     eng = TwinEngine(inst, RESPONSES, **(engine_kw or {}))
     sink = ListSink()
     stats = eng.run(plans, sink)
-    pts = sink.points
+    pts = sink.only()
     f = np.array([p.frequency_hz for p in pts])
     flagged = np.array([any(p.flags.values()) for p in pts])
     return Run(system=system, plan=plan, noise_rms=noise, frequency_hz=f,
@@ -257,4 +244,4 @@ def fixed_plans(periods: float, **kw):
 
 __all__ = ["FS", "random_system", "family", "sweep", "replay", "oracle", "Run",
            "plans_for", "fixed_plans", "block_seconds", "noise_for", "twin_responses",
-           "first_staying_within", "TwinEngine", "ListSink", "shipped_truth"]
+           "first_staying_within", "TwinEngine", "shipped_truth"]

@@ -19,23 +19,10 @@ from sinelab.sweep.config import load_config
 from sinelab.sweep.plan import Integration, Settling, frequency_grid, make_plans
 from sinelab.sweep.scheduler import Engine
 from sinelab.data import shipped_path
+from sinks import ListSink
 
 RESPONSES = (ResponseSpec("C", "o/e"), ResponseSpec("OL", "-o/u"), ResponseSpec("PS", "e/i"),
              ResponseSpec("S", "u/i"))
-
-
-class Sink:
-    def __init__(self):
-        self.points = []
-
-    def begin(self, plan):
-        pass
-
-    def point(self, plan, point):
-        self.points.append(point)
-
-    def end(self, plan, status):
-        self.status = status
 
 
 def sweep(instrument_cfg, freqs, amplitude=3e-3, settling=Settling(mode="adaptive", periods=10)):
@@ -43,9 +30,9 @@ def sweep(instrument_cfg, freqs, amplitude=3e-3, settling=Settling(mode="adaptiv
     plans = make_plans(name="cd", sample_rate_hz=inst.sample_rate_hz, excitation_channel="i",
                        frequency_hz=freqs, amplitude=amplitude, settling=settling,
                        integration=Integration(periods=20, harmonics=2))
-    sink = Sink()
+    sink = ListSink()
     Engine(inst, RESPONSES).run(plans, sink)
-    return inst, sink.points
+    return inst, sink.only()
 
 
 def continuous(model: CDDriveModel, f, gain):

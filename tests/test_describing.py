@@ -24,6 +24,7 @@ from sinelab.sweep.config import config_from_table
 from sinelab.sweep.measure import run_config
 from sinelab.sweep.plan import Integration, Settling, make_plans
 from sinelab.sweep.scheduler import Engine
+from sinks import ListSink
 
 R = (ResponseSpec("C", "o/e"), ResponseSpec("OL", "-o/u"), ResponseSpec("PS", "e/i"),
      ResponseSpec("S", "u/i"))
@@ -135,23 +136,10 @@ def test_jump_region_has_three_solutions_and_sweeps_land_on_them():
                        settling=Settling(mode="adaptive", max_s=3.0),
                        integration=Integration(periods=10))
 
-    class Sink:
-        def __init__(self):
-            self.p = {}
-
-        def begin(self, plan):
-            self.p[plan.name] = []
-
-        def point(self, plan, point):
-            self.p[plan.name].append(point)
-
-        def end(self, plan, status):
-            pass
-
-    sink = Sink()
+    sink = ListSink()
     Engine(inst, [ResponseSpec("H", "x/i")]).run(plans, sink)
-    up = np.array([abs(p.phasor["x"][0]) for p in sink.p["j-up"]])
-    down = np.array([abs(p.phasor["x"][0]) for p in sink.p["j-down"]])[::-1]
+    up = np.array([abs(p.phasor["x"][0]) for p in sink.points["j-up"]])
+    down = np.array([abs(p.phasor["x"][0]) for p in sink.points["j-down"]])[::-1]
     jump = sol.count[:, 0] == 3
     np.testing.assert_allclose(up[jump], sol.amplitude[jump, 0, 2], rtol=0.01)
     np.testing.assert_allclose(down[jump], sol.amplitude[jump, 0, 0], rtol=0.01)

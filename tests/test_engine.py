@@ -20,26 +20,10 @@ from sinelab.sweep.plan import Integration, Settling, frequency_grid, make_plans
 from sinelab.sweep.scheduler import Engine
 
 from conftest import resonance_tf
+from sinks import ListSink
 
 FS = 10_000.0
 DELAY_SAMPLES = 3
-
-
-class ListSink:
-    """Collects the points of every sweep in memory."""
-
-    def __init__(self):
-        self.points: dict[str, list] = {}
-        self.status: dict[str, str] = {}
-
-    def begin(self, plan):
-        self.points[plan.name] = []
-
-    def point(self, plan, point):
-        self.points[plan.name].append(point)
-
-    def end(self, plan, status):
-        self.status[plan.name] = status
 
 
 def zoh_reference(num, den, fs, delay_samples, f):

@@ -20,7 +20,7 @@ from sinelab.data.frf import ResponseSpec
 from sinelab.sweep.plan import Integration, Settling, frequency_grid, make_plans
 from sinelab.sweep.scheduler import Engine
 
-from test_engine import ListSink
+from sinks import ListSink
 
 RATE = 48000.0
 

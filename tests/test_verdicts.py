@@ -25,6 +25,7 @@ from sinelab.data.frf import COVERAGE_95
 from sinelab.instruments import open_instrument
 from sinelab.sweep.config import config_from_table, load_config
 from sinelab.sweep.scheduler import Engine
+from sinks import ListSink
 
 TOL = 1e-4
 
@@ -83,10 +84,10 @@ def _shipped_points(name, **instrument):
     cfg = load_config(shipped_path(f"examples/{name}"))
     inst_cfg = dict(cfg.instrument, **instrument)
     (plan,) = cfg.plans()
-    sink = sf.ListSink()
+    sink = ListSink()
     with open_instrument(inst_cfg) as inst:
         Engine(inst, cfg.responses).run([plan], sink)
-    return cfg, inst_cfg, plan, sink.points
+    return cfg, inst_cfg, plan, sink.only()
 
 
 @pytest.mark.parametrize("name, instrument", [
@@ -108,10 +109,10 @@ def _drive_limit(table, noise):
     t["instrument"] = dict(t["instrument"], noise_rms=noise, seed=5)
     cfg = config_from_table(t)
     (plan,) = cfg.plans()
-    sink = sf.ListSink()
+    sink = ListSink()
     with open_instrument(cfg.instrument) as inst:
         Engine(inst, cfg.responses).run([plan], sink)
-    return cfg, sink.points
+    return cfg, sink.only()
 
 
 @pytest.mark.parametrize("name", ["cd-linear-low.toml", "cd-linear-high.toml"])
