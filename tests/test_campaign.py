@@ -262,6 +262,16 @@ def temporaries(out: Path) -> list[str]:
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     folder = tmp_path_factory.mktemp("reference")
+    # warm the compiled kernels' cache first, with 2 points per sweep: on a fresh clone
+    # the first run also compiles them, which would inflate the campaign time that the
+    # torture's kill windows are drawn from (and the campaign would finish within the
+    # first few kills)
+    warm = folder / "warm"
+    warm.mkdir()
+    write(warm, "drive.toml", DRIVE_SWEEP.replace("points = 20", "points = 2"))
+    proc = run_cli("campaign", write(warm, "camp.toml", DRIVE_CAMPAIGN), "-o",
+                   warm / "warm.h5", "-q")
+    assert proc.returncode == 0, proc.stderr
     camp = drive_campaign(folder)
     out = folder / "ref.h5"
     t0 = time.perf_counter()
