@@ -65,7 +65,7 @@ def write_campaign(folder: Path, kind: str) -> Path:
 
 def child_campaign(camp: str, out: str, jobs: int) -> dict:
     t0 = time.perf_counter()
-    from sinelab.sweep.campaign import load_campaign, run_campaign
+    from sinelab.sweep.campaign.run import load_campaign, run_campaign
 
     c = load_campaign(camp)
     t_load = time.perf_counter() - t0
@@ -77,7 +77,7 @@ def child_campaign(camp: str, out: str, jobs: int) -> dict:
 def child_direct(camp: str, folder: str, which: str = "") -> dict:
     """The variants numbered in ``which`` ("0,3,4"; all when empty), one after another
     with run_config."""
-    from sinelab.sweep.campaign import load_campaign
+    from sinelab.sweep.campaign.run import load_campaign
     from sinelab.sweep.measure import run_config
 
     c = load_campaign(camp)
@@ -144,7 +144,7 @@ def main():
         print(json.dumps(res), flush=True)
         import gc
 
-        gc.freeze()   # as the `sweep` console script ends (sinelab.sweep.cli.entry)
+        gc.freeze()   # as the `sweep` console script ends (sinelab.sweep.cli.app.entry)
         return
     tmp = Path(tempfile.mkdtemp(prefix="bench-campaign-"))
     for k in range(2):

@@ -1,8 +1,8 @@
-"""Numerical describing functions: sinelab.identify.dfnum against python-control.
+"""Numerical describing functions: sinelab.identify.df.numerical against python-control.
 
 The same user function, a dead zone written as a plain lambda (``alpha = 2, delta = 0.5``),
 for 10, 100 and 1000 amplitudes from just above delta (0.51) to 10 delta: wall time of
-``sinelab.identify.dfnum.describing_function`` (default, ``odd=True``, and with the kinks
+``sinelab.identify.df.numerical.describing_function`` (default, ``odd=True``, and with the kinks
 passed as ``breakpoints``) and of ``control.describing_function`` (a 100-point rectangle
 rule, one Python call per sample), the worst relative error of each against the closed
 form, and the speed ratio. Also the ideal relay ``sign(x)`` and a saturation.
@@ -19,7 +19,7 @@ import numpy as np
 
 from _timing import median_time
 
-from sinelab.identify.dfnum import describing_function
+from sinelab.identify.df.numerical import describing_function
 from sinelab.instruments.models import DeadZone, Saturation
 
 

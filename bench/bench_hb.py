@@ -70,8 +70,8 @@ def main():
     ap.add_argument("--sim-repeats", type=int, default=1)
     ap.add_argument("--points", type=int, default=200)
     args = ap.parse_args()
-    from sinelab.identify.harmonic_balance import predict_plan_hb
-    from sinelab.identify.predict import predict_plan
+    from sinelab.identify.hb.predict import predict_plan_hb
+    from sinelab.identify.df.predict import predict_plan
     from sinelab.instruments import open_instrument
     from sinelab.sweep.measure import run_config
 

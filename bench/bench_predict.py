@@ -5,7 +5,7 @@
 Predictions with all solutions for 1000 frequencies x 10 excitation amplitudes: the CD
 drive (nominal dead zone; unique solutions) and a hardening loop with a jump band (three
 solutions), with the closed-form describing function and, where available, the numerical
-one of sinelab.identify.dfnum for the same nonlinearity given as a plain function.
+one of sinelab.identify.df.numerical for the same nonlinearity given as a plain function.
 Medians of the repeats, measured in one run.
 """
 
@@ -21,7 +21,7 @@ def main():
     ap = argparse.ArgumentParser(description="DF prediction benchmark")
     ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args()
-    from sinelab.identify.describing import linearise, predict_responses, solve
+    from sinelab.identify.df.describing import linearise, predict_responses, solve
     from sinelab.data.frf import ResponseSpec
     from sinelab.instruments import open_instrument
     from sinelab.instruments.loop import LoopInstrument
@@ -29,7 +29,7 @@ def main():
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "support"))
     from test_describing import hardening_loop
 
     cd = open_instrument({"kind": "sim:cd-drive"})
@@ -53,7 +53,7 @@ def main():
               f"({t / (f.size * amps.size) * 1e6:.2f} us per point); solutions per point: "
               f"max {sol.count.max()}, {int((sol.count > 1).sum())} points with several")
         try:
-            from sinelab.identify.dfnum import describing_function
+            from sinelab.identify.df.numerical import describing_function
         except ImportError:
             continue
         user = lambda x, nl=nl: nl.phi(x)  # the same nonlinearity as a plain function

@@ -2,7 +2,7 @@
 
     python bench/bench_settling.py [--systems 16] [--seed 2026] [--parts family,fixed,linear,coverage,drive]
 
-* family: the torture family of ``tests/settling_family.py`` (random modal systems, 2..6
+* family: the torture family of ``tests/support/settling_family.py`` (random modal systems, 2..6
   modes over three decades, slow real poles, zeros near modes), noise-free and with output
   noise of 1e-5 and 1e-3 of the median response, adaptive settling at tolerance 1e-4,
   max_s 20: the false-claim rate (settled, yet off by more than 3 x tolerance + 3.5 u), the
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "support"))
 
 import settling_family as sf  # noqa: E402
 from sinks import ListSink  # noqa: E402

@@ -1,11 +1,11 @@
 """Sound-card sweeps through JACK: a 100-point sweep of the device under test, in
 freewheel mode and in real time, and the wall time of the sound-card test suite.
 
-Uses the test infrastructure (tests/jack_server.py: jackd with the dummy driver, and the
+Uses the test infrastructure (tests/support/jack_server.py: jackd with the dummy driver, and the
 DUT client filtering channel 1, looping channel 2 back): 48 kHz, period 256, 100 log
 points 20 Hz .. 19 kHz, adaptive settling (tolerance 1e-5, at least 30 ms: ten time
 constants of the DUT's 1 kHz resonance), integration 20 periods and at least 20 ms. Reports the wall time, the excitation time and the worst error against
-freqz. The suite time is one `python -m pytest tests/test_jack.py tests/test_soundcard.py`.
+freqz. The suite time is one `python -m pytest tests/instruments/test_jack.py tests/instruments/test_soundcard.py`.
 
 Run by hand (CI times nothing):  python bench/bench_soundcard.py [--repeats 3] [--no-suite]
 """
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "tests"))
+sys.path.insert(0, str(HERE.parent / "tests" / "support"))
 
 
 def sweep_once(freewheel: bool, points: int = 100, settle_min_s: float = 0.03):
@@ -94,8 +94,8 @@ def main() -> None:
     if not args.no_suite:
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                               str(HERE.parent / "tests/test_jack.py"),
-                               str(HERE.parent / "tests/test_soundcard.py")],
+                               str(HERE.parent / "tests/instruments/test_jack.py"),
+                               str(HERE.parent / "tests/instruments/test_soundcard.py")],
                               capture_output=True, text=True, cwd=HERE.parent)
         tail = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else proc.stderr
         print(f"sound-card test suite: {time.perf_counter() - t0:.1f} s wall ({tail}), "

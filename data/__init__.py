@@ -6,7 +6,7 @@ are package data; reach them with :func:`shipped_path`.
 
 from importlib import resources as _resources
 
-from .errors import ConfigError, SinelabError, StoreError
+from sinelab.data.errors import ConfigError, SinelabError, StoreError
 
 __all__ = ["ConfigError", "SinelabError", "StoreError", "shipped_path"]
 

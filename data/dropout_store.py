@@ -44,8 +44,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .errors import ConfigError, StoreError
-from .timeseries import check_name
+from sinelab.data.errors import ConfigError, StoreError
+from sinelab.data.timeseries import check_name
 
 GROUP = "dropout"
 #: the gain settings a study may hold, in order
@@ -290,7 +290,7 @@ def write_dropout(path, ds: DropoutDataset, *, append: bool = False,
         The file exists (and neither flag), is not a sinelab file, the folder is missing,
         or the name is taken.
     """
-    from .store import software_version, utc_now, write_atomically
+    from sinelab.data.store import software_version, utc_now, write_atomically
 
     out = Path(path)
     check_dropout_target(out, ds.name, append=append, overwrite=overwrite)
@@ -301,7 +301,7 @@ def write_dropout(path, ds: DropoutDataset, *, append: bool = False,
 def check_dropout_target(path, name: str, *, append: bool = False,
                          overwrite: bool = False) -> None:
     """Refuse, before anything is simulated, a target :func:`write_dropout` would refuse."""
-    from .store import check_target
+    from sinelab.data.store import check_target
 
     check_target(path, name, dropout_names, "dropout study", append=append, overwrite=overwrite)
 
@@ -309,7 +309,7 @@ def check_dropout_target(path, name: str, *, append: bool = False,
 # -- reading ---------------------------------------------------------------------------
 
 def _value(v: Any) -> Any:
-    from .store import attr_value
+    from sinelab.data.store import attr_value
 
     return attr_value(v)
 
@@ -356,7 +356,7 @@ def _read(g, name: str) -> DropoutDataset:
 
 def read_dropout(path, name: str | None = None) -> DropoutDataset:
     """One dropout study of a sinelab HDF5 file; ``name`` may be omitted when there is one."""
-    from .store import Store
+    from sinelab.data.store import Store
 
     with Store(path, "r") as s:
         names = dropout_names(s.file)

@@ -22,7 +22,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .errors import ConfigError
+from sinelab.data.errors import ConfigError
 
 #: coverage factor of a 95 % radius for a circular complex Gaussian error
 COVERAGE_95 = float(np.sqrt(np.log(20.0)))

@@ -32,7 +32,7 @@ import zlib
 from pathlib import Path
 from typing import Any, Iterator
 
-from .errors import StoreError
+from sinelab.data.errors import StoreError
 
 _HEADER = struct.Struct("<QI")
 

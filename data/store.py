@@ -49,8 +49,8 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from .errors import ConfigError, StoreError
-from .frf import ChannelData, FRFDataset, FRFPoint, ResponseData, ResponseSpec
+from sinelab.data.errors import ConfigError, StoreError
+from sinelab.data.frf import ChannelData, FRFDataset, FRFPoint, ResponseData, ResponseSpec
 
 FORMAT = "sinelab"
 FORMAT_VERSION = 1

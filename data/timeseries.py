@@ -31,7 +31,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .errors import ConfigError, StoreError
+from sinelab.data.errors import ConfigError, StoreError
 
 GROUP = "simulations"
 
@@ -211,7 +211,7 @@ def write_simulation(path, ts: TimeSeries, *, append: bool = False,
         The file exists (and neither flag), is not a sinelab file, the folder is missing, or
         the name is taken.
     """
-    from .store import software_version, utc_now, write_atomically
+    from sinelab.data.store import software_version, utc_now, write_atomically
 
     out = Path(path)
     check_simulation_target(out, ts.name, append=append, overwrite=overwrite)
@@ -222,7 +222,7 @@ def write_simulation(path, ts: TimeSeries, *, append: bool = False,
 def check_simulation_target(path, name: str, *, append: bool = False,
                             overwrite: bool = False) -> None:
     """Refuse, before anything is simulated, a target :func:`write_simulation` would refuse."""
-    from .store import check_target
+    from sinelab.data.store import check_target
 
     check_target(path, name, simulation_names, "simulation", append=append, overwrite=overwrite)
 
@@ -230,7 +230,7 @@ def check_simulation_target(path, name: str, *, append: bool = False,
 # -- reading ---------------------------------------------------------------------------
 
 def _value(v: Any) -> Any:
-    from .store import attr_value
+    from sinelab.data.store import attr_value
 
     return attr_value(v)
 
@@ -271,7 +271,7 @@ def _read(g, name: str) -> TimeSeries:
 
 def read_simulation(path, name: str | None = None) -> TimeSeries:
     """One simulation of a sinelab HDF5 file; ``name`` may be omitted when there is one."""
-    from .store import Store
+    from sinelab.data.store import Store
 
     with Store(path, "r") as s:
         names = simulation_names(s.file)

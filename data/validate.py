@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from typing import Any, Iterable, Mapping, Sequence
 
-from .errors import ConfigError
+from sinelab.data.errors import ConfigError
 
 _REQUIRED = object()
 

@@ -43,8 +43,8 @@ whose THD is not known (NaN: harmonics not recorded or above Nyquist) is not val
 Invalid points are counted (``n_invalid_df``) and, with ``exclude_invalid_df=True``, left
 out of the summaries.
 
-:func:`sinelab.identify.dfmeasure.measured_df` gives the describing function measured from the nonlinearity's input
-and output channels, :func:`~sinelab.identify.dfmeasure.df_error` its difference from the closed form ``N(a)`` of a
+:func:`sinelab.identify.df.measured.measured_df` gives the describing function measured from the nonlinearity's input
+and output channels, :func:`~sinelab.identify.df.measured.df_error` its difference from the closed form ``N(a)`` of a
 :class:`~sinelab.instruments.models.Nonlinearity`.
 """
 

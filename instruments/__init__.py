@@ -4,7 +4,7 @@ Backends obey one small streaming protocol (:class:`~sinelab.instruments.base.In
 and are chosen by a ``kind`` string through :func:`open_instrument`.
 """
 
-from .base import Channel, Instrument, InstrumentError, Record
-from .registry import KINDS, open_instrument
+from sinelab.instruments.base import Channel, Instrument, InstrumentError, Record
+from sinelab.instruments.registry import KINDS, open_instrument
 
 __all__ = ["Channel", "Instrument", "InstrumentError", "KINDS", "Record", "open_instrument"]

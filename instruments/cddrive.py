@@ -35,8 +35,8 @@ import numpy as np
 from sinelab.data.errors import ConfigError
 from sinelab.data.validate import check_number
 
-from .loop import Alarm, Block, Junction, Limit, Loop, LoopInstrument, NonlinearElement
-from .models import DeadZone, TransferFunction
+from sinelab.instruments.loop import Alarm, Block, Junction, Limit, Loop, LoopInstrument, NonlinearElement
+from sinelab.instruments.models import DeadZone, TransferFunction
 
 #: the parameter set shipped with sinelab
 DEFAULT_PARAMETERS = "drives/heertjes2006.toml"

@@ -67,9 +67,9 @@ import numpy as np
 
 from sinelab.data.errors import ConfigError
 
-from .base import Channel, InstrumentBase, InstrumentError, InstrumentUnavailable, Record
-from .daq_config import TERMINALS, DAQConfig
-from .daq_config import (  # noqa: F401  (re-exported)
+from sinelab.instruments.base import Channel, InstrumentBase, InstrumentError, InstrumentUnavailable, Record
+from sinelab.instruments.daq_config import TERMINALS, DAQConfig
+from sinelab.instruments.daq_config import (  # noqa: F401  (re-exported)
     MAX_LEAD_S,
     MAX_RANGE_V,
     MAX_SAMPLE_RATE_HZ,

@@ -29,8 +29,8 @@ import numpy as np
 from sinelab.data.errors import ConfigError
 from sinelab.data.validate import Section
 
-from .base import Channel, InstrumentBase, Record
-from .models import (DiscreteTF, Nonlinearity, TransferFunction, discretise_tustin,
+from sinelab.instruments.base import Channel, InstrumentBase, Record
+from sinelab.instruments.models import (DiscreteTF, Nonlinearity, TransferFunction, discretise_tustin,
                      discretise_zoh, nonlinearity_from_config)
 
 
@@ -317,7 +317,7 @@ class Program:
         """
         n = excitation.shape[1]
         if self.generated:
-            from .codegen import run_generated
+            from sinelab.instruments.codegen import run_generated
 
             if gate is not None and gate.shape != (len(self.loop.gates), n):
                 raise ValueError(f"gate must have shape {(len(self.loop.gates), n)}")
@@ -330,7 +330,7 @@ class Program:
             except OSError:
                 # no writable kernel cache: the generic kernel computes the same samples
                 self.generated = False
-        from .simulator import loop_run
+        from sinelab.instruments.simulator import loop_run
 
         ops = self.ops
         if gate is None:

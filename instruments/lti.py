@@ -38,8 +38,8 @@ import numpy as np
 from sinelab.data.errors import ConfigError
 from sinelab.data.validate import Section
 
-from .base import Channel, InstrumentBase, Record
-from .models import ModalSystem, Mode, TransferFunction
+from sinelab.instruments.base import Channel, InstrumentBase, Record
+from sinelab.instruments.models import ModalSystem, Mode, TransferFunction
 
 
 class LTIInstrument(InstrumentBase):
@@ -105,7 +105,7 @@ class LTIInstrument(InstrumentBase):
         self._rng = np.random.default_rng(self.seed)
 
     def run(self, excitation: Mapping[str, np.ndarray]) -> Record:
-        from .simulator import ss_siso_run
+        from sinelab.instruments.simulator import ss_siso_run
 
         n = self._check_block(excitation)
         u = np.ascontiguousarray(excitation["x"], dtype=float)

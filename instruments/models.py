@@ -25,7 +25,7 @@ from sinelab.data.errors import ConfigError
 
 def _phi_gamma(a: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
     """``exp(A h)`` and ``∫_0^h exp(A s) ds B`` from one augmented matrix exponential."""
-    from .signal_np import expm
+    from sinelab.instruments.signal_np import expm
 
     n = a.shape[0]
     m = np.zeros((n + 1, n + 1))
@@ -83,7 +83,7 @@ class TransferFunction:
 
     def discretise(self, sample_rate_hz: float) -> "DiscreteSS":
         """Exact ZOH discretisation at ``sample_rate_hz``, delay included (see module doc)."""
-        from .signal_np import tf2ss
+        from sinelab.instruments.signal_np import tf2ss
 
         a, b, c, dd = tf2ss(self.numerator, self.denominator)
         b = b[:, 0] if b.size else np.zeros(0)
@@ -243,7 +243,7 @@ class ModalSystem:
     def transfer_function(self) -> TransferFunction:
         """The same system as one ratio of polynomials (ill conditioned for many modes over
         decades: for predictions of small systems)."""
-        from .signal_np import ss2tf
+        from sinelab.instruments.signal_np import ss2tf
 
         a, b, c, d = self.state_space()
         num, den = ss2tf(a, b, c, d)
@@ -316,7 +316,7 @@ class DiscreteTF:
     @classmethod
     def from_ba(cls, b, a, sample_rate_hz: float, delay_samples: int = 0) -> "DiscreteTF":
         """From polynomials in ``z^-1`` (``b[0] + b[1] z^-1 + ...``)."""
-        from .signal_np import tf2sos
+        from sinelab.instruments.signal_np import tf2sos
 
         b = np.atleast_1d(np.asarray(b, dtype=float))
         a = np.atleast_1d(np.asarray(a, dtype=float))
@@ -355,7 +355,7 @@ def discretise_tustin(tf: TransferFunction, sample_rate_hz: float,
     ``prewarp_hz``, ``K = w_p / tan(w_p / (2 fs))``. A delay of the continuous block must
     be a whole number of samples (it becomes ``z^-d``).
     """
-    from .signal_np import bilinear_zpk, tf2zpk, zpk2sos
+    from sinelab.instruments.signal_np import bilinear_zpk, tf2zpk, zpk2sos
 
     if prewarp_hz is None:
         k = 2.0 * sample_rate_hz
@@ -381,7 +381,7 @@ def discretise_tustin(tf: TransferFunction, sample_rate_hz: float,
 def discretise_zoh(tf: TransferFunction, sample_rate_hz: float) -> DiscreteTF:
     """Exact ZOH discretisation (fractional delay included, see the module docstring) as a
     cascade of sections and a delay line."""
-    from .signal_np import ss2tf
+    from sinelab.instruments.signal_np import ss2tf
 
     m = tf.discretise(sample_rate_hz)
     n = m.order

@@ -10,35 +10,35 @@ from typing import Any, Callable, Mapping
 
 from sinelab.data.errors import ConfigError
 
-from .base import Instrument
+from sinelab.instruments.base import Instrument
 
 
 def _lti(config: Mapping[str, Any]) -> Instrument:
-    from .lti import LTIInstrument
+    from sinelab.instruments.lti import LTIInstrument
 
     return LTIInstrument.from_config(config)
 
 
 def _loop(config: Mapping[str, Any]) -> Instrument:
-    from .loop import loop_from_config
+    from sinelab.instruments.loop import loop_from_config
 
     return loop_from_config(config)
 
 
 def _cd_drive(config: Mapping[str, Any]) -> Instrument:
-    from .cddrive import CDDrive
+    from sinelab.instruments.cddrive import CDDrive
 
     return CDDrive.from_config(config)
 
 
 def _soundcard(config: Mapping[str, Any]) -> Instrument:
-    from .soundcard import SoundCard
+    from sinelab.instruments.soundcard import SoundCard
 
     return SoundCard.from_config(config)
 
 
 def _daq(config: Mapping[str, Any]) -> Instrument:
-    from .daq import DAQ
+    from sinelab.instruments.daq import DAQ
 
     return DAQ.from_config(config)
 
@@ -78,7 +78,7 @@ def sample_rate_of(config: Mapping[str, Any]) -> float:
         return float(check_number("instrument.sample_rate_hz", config["sample_rate_hz"],
                                   unit="Hz", gt=0))
     if kind == "sim:cd-drive":
-        from .cddrive import load_parameters
+        from sinelab.instruments.cddrive import load_parameters
 
         path = config.get("parameters")
         return float(load_parameters(path if isinstance(path, str) else None)

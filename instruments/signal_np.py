@@ -6,7 +6,7 @@ simulated instrument paid it (``scipy.linalg`` alone 0.25 s). These are the
 single-input single-output cases of scipy's algorithms (controller canonical form,
 ``poly`` of the state matrix, the bilinear map of zeros and poles, scipy's "nearest"
 pairing of zeros and poles into second-order sections) and the scaling-and-squaring
-matrix exponential; ``tests/test_signal_np.py`` checks them against scipy itself.
+matrix exponential; ``tests/instruments/test_signal_np.py`` checks them against scipy itself.
 """
 
 from __future__ import annotations

@@ -56,7 +56,7 @@ import numpy as np
 from sinelab.data.errors import ConfigError
 from sinelab.data.validate import Section, check_name
 
-from .base import Channel, InstrumentBase, InstrumentError, InstrumentUnavailable, Record
+from sinelab.instruments.base import Channel, InstrumentBase, InstrumentError, InstrumentUnavailable, Record
 
 #: the digital full scale of a sound card's samples
 FULL_SCALE = 1.0

@@ -29,7 +29,7 @@ from sinelab.data.errors import ConfigError
 from sinelab.data.frf import ResponseSpec, parse_responses
 from sinelab.data.validate import Section, check_name, parse_toml, read_toml
 
-from .plan import Integration, Ramp, Settling, SweepPlan, frequency_grid, make_plans
+from sinelab.sweep.plan import Integration, Ramp, Settling, SweepPlan, frequency_grid, make_plans
 
 TOP_LEVEL = ("name", "description", "instrument", "excitation", "frequencies", "settling",
              "integration", "responses")

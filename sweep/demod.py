@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .quantiles import chi2_quantile
+from sinelab.sweep.quantiles import chi2_quantile
 
 
 @dataclass(frozen=True, eq=False)

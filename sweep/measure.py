@@ -15,8 +15,8 @@ from sinelab.data.errors import StoreError
 from sinelab.data.store import ChannelInfo, Store, StoreSink, SweepLayout, check_new_names
 from sinelab.instruments import open_instrument
 
-from .config import SweepConfig
-from .scheduler import Engine, ProgressFn, RunStats, check_plans
+from sinelab.sweep.config import SweepConfig
+from sinelab.sweep.scheduler import Engine, ProgressFn, RunStats, check_plans
 
 #: flags the engine adds to the instrument's own
 ENGINE_FLAGS = ("excess_scatter",)

@@ -40,10 +40,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .demod import Demodulator
-from .steady import drift_leaks
-from .plan import FLOOR_WINDOWS
-from .quantiles import chi2_quantile
+from sinelab.sweep.demod import Demodulator
+from sinelab.sweep.steady import drift_leaks
+from sinelab.sweep.plan import FLOOR_WINDOWS
+from sinelab.sweep.quantiles import chi2_quantile
 
 #: floor blocks of a point's fundamental (more where FLOOR_WINDOWS integrations need more)
 FLOOR_BLOCKS = 64

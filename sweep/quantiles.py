@@ -3,7 +3,7 @@
 ``import scipy.stats`` costs about 0.3 s a process (more than a short simulated sweep), and
 the engine needs only the quantiles of its noise tests: chi-square by Newton's method on
 the regularised incomplete gamma function, F by bisection on the regularised incomplete
-beta function (Numerical Recipes, 3rd ed., sections 6.2 and 6.4). ``tests/test_demod.py``
+beta function (Numerical Recipes, 3rd ed., sections 6.2 and 6.4). ``tests/sweep/test_demod.py``
 checks both against ``scipy.stats``.
 """
 
@@ -54,7 +54,7 @@ def chi2_quantile(p: float, dof: int) -> float:
     (scipy's ``chi2.ppf``, without importing scipy: about 0.3 s a process). Newton's
     method on P(dof/2, x/2) from the Wilson-Hilferty approximation, safeguarded by
     bisection; relative accuracy about 1e-12 for p up to 0.999, the one this module
-    uses (tests/test_demod.py checks it against scipy; nearer 1, 1 - P loses digits)."""
+    uses (tests/sweep/test_demod.py checks it against scipy; nearer 1, 1 - P loses digits)."""
     if not (0.0 < p < 1.0) or dof < 1:
         raise ValueError(f"chi2_quantile: p = {p!r} must be in (0, 1), dof = {dof!r} >= 1")
     a = dof / 2.0

@@ -39,11 +39,11 @@ from sinelab.data.errors import ConfigError
 from sinelab.data.frf import FRFPoint, ResponseSpec
 from sinelab.instruments.base import Instrument
 
-from . import steady
-from .demod import Demodulator, combine
-from .noise_floor import NoiseFloor
-from .plan import PointPlan, SweepPlan, floor_samples, ramp_blocks_for
-from .uncertainty import point_uncertainty, residual_uncertainty
+from sinelab.sweep import steady
+from sinelab.sweep.demod import Demodulator, combine
+from sinelab.sweep.noise_floor import NoiseFloor
+from sinelab.sweep.plan import PointPlan, SweepPlan, floor_samples, ramp_blocks_for
+from sinelab.sweep.uncertainty import point_uncertainty, residual_uncertainty
 
 
 #: most repetitions of a point whose record a repeat flag invalidated

@@ -73,7 +73,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .quantiles import chi2_quantile
+from sinelab.sweep.quantiles import chi2_quantile
 
 #: relative level below which differences are floating-point round-off
 ROUNDOFF = 1e-11

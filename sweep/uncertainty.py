@@ -36,8 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .noise_floor import FloorAt
-from .quantiles import f_quantile
+from sinelab.sweep.noise_floor import FloorAt
+from sinelab.sweep.quantiles import f_quantile
 
 #: the F test's level for excess scatter
 P_EXCESS = 0.999

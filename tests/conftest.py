@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import math
+import sys
 import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+# the tests' support code (the JACK server, the browser, system packages, shared sinks and
+# families) is imported by module name from tests/support
+sys.path.insert(0, str(Path(__file__).resolve().parent / "support"))
 
 # The JACK server (dummy driver) and the device under test for the sound-card tests,
 # defined in jack_server.py: `jack` (session), `dut_client` (module), `dut` (function).

@@ -1,0 +1,2 @@
+"""Harmonic balance of Lur'e loops: the system, the AFT, prediction, Floquet stability,
+continuation."""

@@ -1,0 +1,1 @@
+"""FRF comparison reports: build the report objects, draw their figures, write HTML."""

@@ -1,0 +1,1 @@
+"""Measurement campaigns: spec, journals, output, run; executors (serial, pool, Dask)."""

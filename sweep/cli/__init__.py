@@ -1,0 +1,1 @@
+"""The ``sweep`` command: thin click commands over the library."""
