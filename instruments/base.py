@@ -133,14 +133,26 @@ class Instrument(Protocol):
     def __exit__(self, *exc: object) -> None: ...
 
 
+#: the highest excitation frequency of a sweep, a simulation or a dropout search, as a
+#: fraction of the sample rate (the one source of this limit)
+MAX_FREQUENCY_RATIO = 0.4
+
+
 class InstrumentBase:
-    """Shared helpers for backends: channel lookup, block checks, context manager."""
+    """Shared helpers for backends: channel lookup, block checks, context manager.
+
+    A simulated instrument owns its loop: ``loop`` (a
+    :class:`~sinelab.instruments.loop.Loop`) and ``program`` (its compiled
+    :class:`~sinelab.instruments.loop.Program` at the sample rate) are set; hardware
+    leaves both None. :func:`require_loop` is what predictions call."""
 
     kind: str = ""
     sample_rate_hz: float
     channels: tuple[Channel, ...] = ()
     outputs: tuple[Channel, ...] = ()
     flag_names: tuple[str, ...] = ()
+    loop: Any = None
+    program: Any = None
 
     def output(self, name: str) -> Channel:
         for ch in self.outputs:
@@ -174,3 +186,14 @@ class InstrumentBase:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def require_loop(instrument) -> tuple[Any, Any]:
+    """The ``(loop, program)`` a simulated instrument runs; a ConfigError naming the kind
+    for one that simulates none (hardware: predictions and margins need a model)."""
+    loop = getattr(instrument, "loop", None)
+    program = getattr(instrument, "program", None)
+    if loop is None or program is None:
+        raise ConfigError(f"instrument.kind = {getattr(instrument, 'kind', '')!r}: needs a "
+                          "simulated loop (sim:lti, sim:loop, sim:cd-drive)")
+    return loop, program

@@ -30,6 +30,7 @@ systems of many modes over decades that a single polynomial cannot represent.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Mapping
 
@@ -120,6 +121,26 @@ class LTIInstrument(InstrumentBase):
         if self.noise_rms:
             y += self.noise_rms * self._rng.standard_normal(n)
         return Record({"x": u.copy(), "y": y})
+
+    @functools.cached_property
+    def loop(self):
+        """The system as a one-block loop ``x -> H -> y`` (the modal form as one
+        polynomial ratio), for predictions; the simulation itself runs :attr:`model`."""
+        from sinelab.instruments.loop import Block, Loop
+
+        tf = self.tf
+        if isinstance(tf, ModalSystem):
+            tf = tf.transfer_function()
+        return Loop(name="sim:lti", inputs=("x",), blocks=(Block("H", "x", "y", tf, "zoh"),),
+                    units={"x": self.channels[0].unit, "y": self.channels[1].unit},
+                    record=(("x", "x"), ("y", "y")))
+
+    @functools.cached_property
+    def program(self):
+        """:attr:`loop` compiled at the sample rate."""
+        from sinelab.instruments.loop import Program
+
+        return Program(self.loop, self.sample_rate_hz)
 
     def describe(self) -> dict[str, Any]:
         return {

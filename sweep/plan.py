@@ -21,9 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sinelab.data.errors import ConfigError
-
-#: highest frequency allowed, as a fraction of the sample rate (0.8 of Nyquist)
-MAX_FRACTION_OF_FS = 0.4
+from sinelab.instruments.base import MAX_FREQUENCY_RATIO
 
 
 def _ceil(x: float) -> int:
@@ -317,11 +315,11 @@ CHECK_BLOCKS = 8
 
 
 def _point(index, f, amp, fs, settling: Settling, integration: Integration) -> PointPlan:
-    if f > MAX_FRACTION_OF_FS * fs:
+    if f > MAX_FREQUENCY_RATIO * fs:
         raise ConfigError(
-            f"frequencies: {f:g} Hz is too high: must be <= {MAX_FRACTION_OF_FS:g} x "
-            f"instrument.sample_rate_hz = {MAX_FRACTION_OF_FS * fs:g} Hz "
-            f"(at least {1 / MAX_FRACTION_OF_FS:g} samples per period)"
+            f"frequencies: {f:g} Hz is too high: must be <= {MAX_FREQUENCY_RATIO:g} x "
+            f"instrument.sample_rate_hz = {MAX_FREQUENCY_RATIO * fs:g} Hz "
+            f"(at least {1 / MAX_FREQUENCY_RATIO:g} samples per period)"
         )
     h_valid = max(k for k in range(1, integration.harmonics + 2) if k * f < 0.5 * fs)
     total_periods = max(integration.periods, _ceil(integration.min_s * f))

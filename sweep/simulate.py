@@ -47,6 +47,7 @@ import numpy as np
 
 from sinelab.data.errors import ConfigError
 from sinelab.data.validate import Section, check_name, parse_toml, read_toml, check_number
+from sinelab.instruments.base import MAX_FREQUENCY_RATIO
 
 KINDS = ("sine", "shock", "black-dot")
 #: samples per run() call; flags are refined to single samples where one fired
@@ -54,7 +55,6 @@ BLOCK_SAMPLES = 1024
 #: most samples (settling and record) one simulation runs; they are held in memory
 MAX_SAMPLES = 50_000_000
 #: highest excitation frequency as a fraction of the sample rate (as for sweeps)
-MAX_FREQUENCY_RATIO = 0.4
 
 
 def _num(key: str, value, **bounds):

@@ -50,7 +50,8 @@ from sinelab.data.dropout_store import DropoutDataset, DropoutLevels
 from sinelab.data.errors import ConfigError
 from sinelab.data.validate import Section, check_name, parse_toml, read_toml
 
-from sinelab.identify.df.dropout_search import (FLAG_LIMITS, MAX_FREQUENCY_RATIO, DropoutSearch, TrialEvent,
+from sinelab.instruments.base import MAX_FREQUENCY_RATIO
+from sinelab.identify.df.dropout_search import (FLAG_LIMITS, DropoutSearch, TrialEvent,
                              frequencies, search_dropout)
 
 __all__ = ["DropoutConfig", "DropoutPrediction", "DropoutSearch", "FLAG_LIMITS",

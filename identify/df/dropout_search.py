@@ -23,11 +23,11 @@ import numpy as np
 
 from sinelab.data.errors import ConfigError, SinelabError
 from sinelab.data.validate import check_number
+from sinelab.instruments.base import MAX_FREQUENCY_RATIO
 
 #: instrument flag -> dropout limit it stands for
 FLAG_LIMITS = {"track_loss": "track", "saturated": "saturation"}
 #: highest excitation frequency as a fraction of the sample rate (as for sweeps)
-MAX_FREQUENCY_RATIO = 0.4
 #: widening factor and most widening steps when a bracket end is on the wrong side
 WIDEN = 4.0
 MAX_WIDEN = 15

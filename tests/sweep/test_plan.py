@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from sinelab.data.errors import ConfigError
+from sinelab.instruments.base import MAX_FREQUENCY_RATIO
 from sinelab.sweep.plan import (
-    MAX_FRACTION_OF_FS,
     Integration,
     Ramp,
     Settling,
@@ -216,7 +216,7 @@ def test_stage_bounds_are_inclusive_where_documented():
 
 def test_frequency_above_0_4_fs_is_rejected():
     fs = 8000.0
-    plans([100.0, MAX_FRACTION_OF_FS * fs], fs=fs)        # the limit itself is allowed
+    plans([100.0, MAX_FREQUENCY_RATIO * fs], fs=fs)        # the limit itself is allowed
     with pytest.raises(ConfigError) as info:
         plans([100.0, 3300.0], fs=fs)
     msg = str(info.value)
