@@ -1,5 +1,17 @@
 """sinelab.data: the FRF dataset, its HDF5 store, and the data sinelab ships.
 
+The ground floor of sinelab (it imports nothing of sinelab above it):
+
+* :mod:`~sinelab.data.errors`: the exception root and its general subclasses;
+* :mod:`~sinelab.data.validate`: typed, range-checked config values and the one name
+  rule (:func:`~sinelab.data.validate.check_name`);
+* :mod:`~sinelab.data.atomic`: files written in one piece;
+* :mod:`~sinelab.data.attributes`: HDF5 attributes as plain values (metadata, JSON);
+* :mod:`~sinelab.data.frf`: the FRF dataset; :mod:`~sinelab.data.store`: its HDF5 store;
+  :mod:`~sinelab.data.timeseries` (simulations) and :mod:`~sinelab.data.dropout_store`
+  (dropout studies) in the same file format; :mod:`~sinelab.data.journal`: the
+  append-only journal of a campaign's points.
+
 The shipped files (example sweep configs in ``examples/``, parameter sets in ``drives/``)
 are package data; reach them with :func:`shipped_path`.
 """

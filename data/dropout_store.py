@@ -32,6 +32,8 @@ simulations (:mod:`sinelab.data.store`, format version 1; a file may hold any mi
 
 The file is written atomically like :mod:`sinelab.data.timeseries`: into a temporary file in
 the same folder, renamed over the target when complete (appending copies the file first).
+Metadata attributes are written and read by :mod:`sinelab.data.attributes`; the study's name
+follows :func:`sinelab.data.validate.check_name`.
 """
 
 from __future__ import annotations
@@ -44,15 +46,15 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from sinelab.data.attributes import attr_value, json_attr, read_metadata, write_metadata
 from sinelab.data.errors import ConfigError, StoreError
-from sinelab.data.timeseries import check_name
+from sinelab.data.validate import check_name
 
 GROUP = "dropout"
 #: the gain settings a study may hold, in order
 VARIANTS = ("nominal", "low_gain", "high_gain")
 #: limit names and their integer codes in the file
 LIMIT_CODES = {"none": 0, "track": 1, "saturation": 2}
-_LIMIT_NAMES = {v: k for k, v in LIMIT_CODES.items()}
 _PREDICTED = ("i_drop_predicted", "i_track_predicted", "i_sat_predicted", "o_hat_predicted",
               "gain_predicted")
 _MEASURED = ("i_drop_measured", "i_drop_measured_lo", "i_drop_measured_hi")
@@ -171,7 +173,7 @@ class DropoutDataset:
     metadata: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        check_name("name", self.name)
+        check_name(self.name)
         f = np.asarray(self.frequency_hz, dtype=float)
         if f.ndim != 1 or f.size == 0 or not np.all(np.isfinite(f)) or not np.all(f > 0):
             raise ConfigError("frequency_hz: must be a non-empty 1-D array of frequencies > 0 "
@@ -223,13 +225,6 @@ class DropoutDataset:
 
 # -- writing ---------------------------------------------------------------------------
 
-def _set_attr(attrs, key: str, value: Any) -> None:
-    if isinstance(value, (str, bool, int, float, np.integer, np.floating, np.bool_)):
-        attrs[key] = value
-    else:
-        attrs[key + "_json"] = json.dumps(value, default=str)
-
-
 def _write_levels(g, lv: DropoutLevels) -> None:
     def put(key, data, dtype):
         d = g.create_dataset(key, data=data, dtype=dtype)
@@ -257,9 +252,7 @@ def _write_group(h5, ds: DropoutDataset, created_utc: str, software: str, where)
     meta = dict(ds.metadata)
     meta.setdefault("created_utc", created_utc)
     meta.setdefault("software_version", software)
-    for key, value in meta.items():
-        if key not in ("kind", "created_index", "variants", "limit_codes"):
-            _set_attr(g.attrs, key, value)
+    write_metadata(g.attrs, meta, skip=("kind", "created_index", "variants", "limit_codes"))
     g.attrs["kind"] = "dropout"
     g.attrs["created_index"] = len(root) - 1
     g.attrs["variants_json"] = json.dumps(list(ds.levels))
@@ -290,11 +283,11 @@ def write_dropout(path, ds: DropoutDataset, *, append: bool = False,
         The file exists (and neither flag), is not a sinelab file, the folder is missing,
         or the name is taken.
     """
-    from sinelab.data.store import software_version, utc_now, write_atomically
+    from sinelab.data.store import software_version, utc_now, write_store_atomically
 
     out = Path(path)
     check_dropout_target(out, ds.name, append=append, overwrite=overwrite)
-    write_atomically(out, lambda store: _write_group(store.file, ds, utc_now(),
+    write_store_atomically(out, lambda store: _write_group(store.file, ds, utc_now(),
                                                      software_version(), out), append=append)
 
 
@@ -308,12 +301,6 @@ def check_dropout_target(path, name: str, *, append: bool = False,
 
 # -- reading ---------------------------------------------------------------------------
 
-def _value(v: Any) -> Any:
-    from sinelab.data.store import attr_value
-
-    return attr_value(v)
-
-
 def dropout_names(h5) -> list[str]:
     """Dropout study names of an open h5py file, in the order they were written."""
     if GROUP not in h5:
@@ -323,7 +310,7 @@ def dropout_names(h5) -> list[str]:
 
 
 def _codes_to_names(d) -> tuple[str, ...]:
-    codes = json.loads(_value(d.attrs.get("codes_json", json.dumps(LIMIT_CODES))))
+    codes = json_attr(d.attrs, "codes_json", LIMIT_CODES)
     names = {int(v): k for k, v in codes.items()}
     return tuple(names.get(int(c), "none") for c in d[()])
 
@@ -340,13 +327,7 @@ def _read_levels(g) -> DropoutLevels:
 
 
 def _read(g, name: str) -> DropoutDataset:
-    meta: dict[str, Any] = {}
-    for key, raw in g.attrs.items():
-        value = _value(raw)
-        if key.endswith("_json"):
-            meta[key[:-5]] = json.loads(value)
-        else:
-            meta[key] = value
+    meta = read_metadata(g.attrs)
     variants = meta.pop("variants", None) or ["nominal"]
     meta.pop("limit_codes", None)
     levels = {v: _read_levels(g if v == "nominal" else g[v]) for v in variants}
@@ -378,7 +359,7 @@ def dropout_summaries(h5) -> list[dict[str, Any]]:
     for n in dropout_names(h5):
         g = h5[GROUP][n]
         f = np.asarray(g["frequency_hz"][()])
-        variants = json.loads(_value(g.attrs.get("variants_json", '["nominal"]')))
+        variants = json_attr(g.attrs, "variants_json", ["nominal"])
         measured = [v for v in variants
                     if "i_drop_measured" in (g if v == "nominal" else g[v])]
         out.append({
@@ -389,7 +370,7 @@ def dropout_summaries(h5) -> list[dict[str, Any]]:
             "stop_hz": float(f.max()) if f.size else math.nan,
             "variants": variants,
             "measured": measured,
-            "model_kind": str(_value(g.attrs.get("model_kind", ""))),
-            "created_utc": str(_value(g.attrs.get("created_utc", ""))),
+            "model_kind": str(attr_value(g.attrs.get("model_kind", ""))),
+            "created_utc": str(attr_value(g.attrs.get("created_utc", ""))),
         })
     return out

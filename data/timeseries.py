@@ -6,10 +6,11 @@ A simulation is one group under ``/simulations`` of the same file format as the 
     /simulations/<name>/
         attrs: kind = "simulation", created_index, scenario (JSON), scenario_kind,
                channel_order_json, and every metadata entry of the TimeSeries: text and
-               numbers as they are, other values as JSON in "<key>_json" (from
-               sweep simulate: config_toml, config_json, instrument_json, description,
-               software_version, created_utc, sample_rate_hz, settle_s, channel,
-               settle_flags_json, flag_resolution_samples)
+               numbers as they are, other values as JSON in "<key>_json"
+               (sinelab.data.attributes; from sweep simulate: config_toml, config_json,
+               instrument_json, description, software_version, created_utc,
+               sample_rate_hz, settle_s, channel, settle_flags_json,
+               flag_resolution_samples)
         time_s                  (n,)  float64  s         t = 0 at the first recorded sample
         channels/<ch>           (n,)  float64  attrs: units
         flags/<flag>            (n,)  bool     attrs: first_s (NaN: never), units = "1"
@@ -18,12 +19,12 @@ A simulation is one group under ``/simulations`` of the same file format as the 
 
 The file is written once, atomically: into a temporary file in the same folder that is
 renamed over the target when complete (appending copies the existing file first), so no
-half-written file is ever visible.
+half-written file is ever visible. Names (of the simulation, its channels and flags) follow
+:func:`sinelab.data.validate.check_name`.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,18 +32,13 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from sinelab.data.attributes import attr_value, json_attr, read_metadata, write_metadata
 from sinelab.data.errors import ConfigError, StoreError
+from sinelab.data.validate import check_name
 
 GROUP = "simulations"
-
-
-def check_name(what: str, name: Any) -> str:
-    """A name usable as one HDF5 path component: text, no '/', not '.' or '..'."""
-    if (not isinstance(name, str) or not name or "/" in name or "\x00" in name
-            or name in (".", "..")):
-        raise ConfigError(f"{what} = {name!r}: must be a non-empty name without '/', and not "
-                          "'.' or '..'")
-    return name
+#: metadata stored as JSON under its own name (not "<key>_json")
+_JSON_KEYS = ("scenario",)
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -81,7 +77,7 @@ class TimeSeries:
     metadata: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        check_name("name", self.name)
+        check_name(self.name)
         t = np.asarray(self.time_s, dtype=float)
         if t.ndim != 1 or t.size == 0 or not np.all(np.isfinite(t)):
             raise ConfigError(f"time_s: must be a non-empty 1-D array of finite times (s), "
@@ -91,7 +87,7 @@ class TimeSeries:
         n = t.size
         channels = {}
         for name, a in self.channels.items():
-            check_name("channel", name)
+            check_name(name, "channel")
             a = np.asarray(a, dtype=float)
             if a.shape != (n,):
                 raise ConfigError(f"channel {name!r}: shape {a.shape}, expected ({n},) like "
@@ -104,7 +100,7 @@ class TimeSeries:
                 raise ConfigError(f"units[{name!r}] = {unit!r}: must be text without NUL")
         flags = {}
         for name, a in self.flags.items():
-            check_name("flag", name)
+            check_name(name, "flag")
             a = np.asarray(a)
             if a.shape != (n,) or a.dtype != bool:
                 raise ConfigError(f"flag {name!r}: must be a bool array of shape ({n},), got "
@@ -148,15 +144,6 @@ class TimeSeries:
 
 # -- writing ---------------------------------------------------------------------------
 
-def _set_attr(attrs, key: str, value: Any) -> None:
-    if key == "scenario":  # the scenario table, as JSON under its own name
-        attrs[key] = json.dumps(value, default=str)
-    elif isinstance(value, (str, bool, int, float, np.integer, np.floating, np.bool_)):
-        attrs[key] = value
-    else:
-        attrs[key + "_json"] = json.dumps(value, default=str)
-
-
 def _write_group(h5, ts: TimeSeries, created_utc: str, software: str, where) -> None:
     sims = h5.require_group(GROUP)
     if ts.name in sims:
@@ -167,10 +154,7 @@ def _write_group(h5, ts: TimeSeries, created_utc: str, software: str, where) -> 
     meta.setdefault("created_utc", created_utc)
     meta.setdefault("software_version", software)
     meta["channel_order"] = list(ts.channels)
-    for key, value in meta.items():
-        if key in ("kind", "created_index"):
-            continue
-        _set_attr(g.attrs, key, value)
+    write_metadata(g.attrs, meta, skip=("kind", "created_index"), json_keys=_JSON_KEYS)
     g.attrs["kind"] = "simulation"
     g.attrs["created_index"] = len(sims) - 1
     if isinstance(meta.get("scenario"), Mapping) and "kind" in meta["scenario"]:
@@ -211,11 +195,11 @@ def write_simulation(path, ts: TimeSeries, *, append: bool = False,
         The file exists (and neither flag), is not a sinelab file, the folder is missing, or
         the name is taken.
     """
-    from sinelab.data.store import software_version, utc_now, write_atomically
+    from sinelab.data.store import software_version, utc_now, write_store_atomically
 
     out = Path(path)
     check_simulation_target(out, ts.name, append=append, overwrite=overwrite)
-    write_atomically(out, lambda store: _write_group(store.file, ts, utc_now(),
+    write_store_atomically(out, lambda store: _write_group(store.file, ts, utc_now(),
                                                      software_version(), out), append=append)
 
 
@@ -229,25 +213,6 @@ def check_simulation_target(path, name: str, *, append: bool = False,
 
 # -- reading ---------------------------------------------------------------------------
 
-def _value(v: Any) -> Any:
-    from sinelab.data.store import attr_value
-
-    return attr_value(v)
-
-
-def _metadata(attrs) -> dict[str, Any]:
-    meta: dict[str, Any] = {}
-    for key, raw in attrs.items():
-        value = _value(raw)
-        if key == "scenario":
-            meta[key] = json.loads(value)
-        elif key.endswith("_json"):
-            meta[key[:-5]] = json.loads(value)
-        else:
-            meta[key] = value
-    return meta
-
-
 def simulation_names(h5) -> list[str]:
     """Simulation names of an open h5py file, in the order they were written."""
     if GROUP not in h5:
@@ -257,10 +222,10 @@ def simulation_names(h5) -> list[str]:
 
 
 def _read(g, name: str) -> TimeSeries:
-    meta = _metadata(g.attrs)
+    meta = read_metadata(g.attrs, json_keys=_JSON_KEYS)
     order = meta.pop("channel_order", None) or list(g["channels"])
     channels = {c: np.asarray(g["channels"][c][()]) for c in order}
-    units = {c: _value(g["channels"][c].attrs.get("units", "")) for c in order}
+    units = {c: attr_value(g["channels"][c].attrs.get("units", "")) for c in order}
     flags = {f: np.asarray(g["flags"][f][()], dtype=bool) for f in g["flags"]} \
         if "flags" in g else {}
     if "flags" in g:
@@ -293,9 +258,8 @@ def simulation_summaries(h5) -> list[dict[str, Any]]:
     for n in simulation_names(h5):
         g = h5[GROUP][n]
         t = g["time_s"]
-        fs = float(_value(g.attrs.get("sample_rate_hz", math.nan)))
-        order = g.attrs.get("channel_order_json")
-        channels = json.loads(_value(order)) if order is not None else list(g["channels"])
+        fs = float(attr_value(g.attrs.get("sample_rate_hz", math.nan)))
+        channels = json_attr(g.attrs, "channel_order_json", list(g["channels"]))
         fired = {}
         for f in g["flags"] if "flags" in g else []:
             first = float(g["flags"][f].attrs.get("first_s", math.nan))
@@ -304,12 +268,12 @@ def simulation_summaries(h5) -> list[dict[str, Any]]:
         out.append({
             "name": n,
             "kind": "simulation",
-            "scenario_kind": str(_value(g.attrs.get("scenario_kind", "?"))),
+            "scenario_kind": str(attr_value(g.attrs.get("scenario_kind", "?"))),
             "samples": int(t.shape[0]),
             "duration_s": t.shape[0] / fs if fs > 0 else math.nan,
             "sample_rate_hz": fs,
             "channels": channels,
             "flags_fired": fired,
-            "created_utc": str(_value(g.attrs.get("created_utc", ""))),
+            "created_utc": str(attr_value(g.attrs.get("created_utc", ""))),
         })
     return out

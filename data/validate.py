@@ -7,6 +7,10 @@ values. Every error names the dotted key, the value and what is allowed, for exa
 
 Call :meth:`Section.finish` last: it rejects keys nobody asked for (typos must not pass
 silently). Used by the sweep config and by every instrument backend.
+
+:func:`check_number`, :func:`check_numbers` check single values; :func:`check_name` is the
+one rule for names (of sweeps, simulations, campaigns, channels, flags); :func:`read_toml`
+and :func:`parse_toml` read TOML with one-line errors.
 """
 
 from __future__ import annotations
@@ -165,9 +169,31 @@ def check_numbers(name: str, value: Any, *, unit: str = "", min_len: int = 1, **
 _NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
 
 
-def check_name(name: str, key: str = "name") -> str:
-    """A name usable as an HDF5 group: letters, digits, ``_ . -``, not ``.`` or ``..``."""
-    if not name or not set(name) <= _NAME_CHARS or set(name) == {"."}:
+def check_name(name: Any, key: str = "name") -> str:
+    """The one name rule of sinelab: a name usable as one HDF5 path component and as part of
+    a file name (sweeps, simulations, dropout studies, campaigns, variants, and the channels
+    and flags stored under them).
+
+    Parameters
+    ----------
+    name : str
+        Letters, digits, ``_``, ``.`` and ``-`` only (so no ``/``, no NUL, no space), not
+        empty and not only dots (``.``, ``..``).
+    key : str
+        What the error names (``"name"``, ``"channel"``, ``"variant[2].name"``).
+
+    Returns
+    -------
+    str
+        ``name``.
+
+    Raises
+    ------
+    ConfigError
+        ``<key> = <name>: use letters, digits, ...``.
+    """
+    if (not isinstance(name, str) or not name or not set(name) <= _NAME_CHARS
+            or set(name) == {"."}):
         raise ConfigError(f"{key} = {name!r}: use letters, digits, '_', '.' and '-' only "
                           "(and not '.' or '..')")
     return name

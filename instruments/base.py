@@ -136,6 +136,9 @@ class Instrument(Protocol):
 #: the highest excitation frequency of a sweep, a simulation or a dropout search, as a
 #: fraction of the sample rate (the one source of this limit)
 MAX_FREQUENCY_RATIO = 0.4
+#: how the kind of a simulated instrument begins (``"sim:lti"``); the list of kinds is
+#: :data:`sinelab.instruments.registry.KINDS`, those simulating a loop ``SIMULATED_KINDS``
+SIMULATED_PREFIX = "sim:"
 
 
 class InstrumentBase:
@@ -189,11 +192,30 @@ class InstrumentBase:
 
 
 def require_loop(instrument) -> tuple[Any, Any]:
-    """The ``(loop, program)`` a simulated instrument runs; a ConfigError naming the kind
-    for one that simulates none (hardware: predictions and margins need a model)."""
+    """The ``(loop, program)`` a simulated instrument runs.
+
+    Parameters
+    ----------
+    instrument : Instrument
+        An open instrument; a simulated one (a ``"sim:..."`` kind) has ``loop`` and
+        ``program`` set, hardware leaves them None.
+
+    Returns
+    -------
+    loop : Loop
+    program : Program
+        ``loop`` compiled at the instrument's sample rate.
+
+    Raises
+    ------
+    ConfigError
+        The instrument simulates no loop (hardware: predictions and margins need a model);
+        the message names its kind.
+    """
     loop = getattr(instrument, "loop", None)
     program = getattr(instrument, "program", None)
     if loop is None or program is None:
-        raise ConfigError(f"instrument.kind = {getattr(instrument, 'kind', '')!r}: needs a "
-                          "simulated loop (sim:lti, sim:loop, sim:cd-drive)")
+        raise ConfigError(f"instrument.kind = {getattr(instrument, 'kind', '')!r}: simulates "
+                          f"no loop; predictions and margins need a simulated instrument "
+                          f"(a {SIMULATED_PREFIX!r} kind)")
     return loop, program

@@ -9,8 +9,10 @@ with numba. Coefficients stay arguments, so one compiled kernel serves every par
 set of that structure (the drive at any alpha, delta, noise level).
 
 The arithmetic is the generic kernel's, operation for operation (no fastmath), so both
-produce identical samples; the tests check that. Generated modules are written to a cache
-folder (``$SINELAB_CACHE`` or ``~/.cache/sinelab/kernels``) named by a hash of the
+produce identical samples; the tests check that. Generated modules are written (atomically,
+:func:`sinelab.data.atomic.write_atomically`) to a cache folder, :func:`cache_dir`
+(``$SINELAB_CACHE/kernels``, else ``kernels`` in the user cache folder of platformdirs:
+``$XDG_CACHE_HOME/sinelab`` or ``~/.cache/sinelab`` on Linux), named by a hash of the
 structure, so numba's on-disk cache (``cache=True``) compiles each structure once per
 machine.
 """
@@ -24,13 +26,22 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import platformdirs
 
+from sinelab.data.atomic import write_atomically
+
+#: the kernels compiled in this process, by structure hash. A process-wide cache of code,
+#: not per-run state: a kernel depends only on the loop's structure (coefficients and
+#: states are arguments), so every run of that structure may share it.
 _LOADED: dict[str, object] = {}
 
 
 def cache_dir() -> Path:
+    """The folder of the generated kernel modules, read from the environment at each call:
+    ``$SINELAB_CACHE/kernels`` when that is set, else ``kernels`` under
+    ``platformdirs.user_cache_dir("sinelab")`` (which honours ``$XDG_CACHE_HOME``)."""
     root = os.environ.get("SINELAB_CACHE")
-    base = Path(root) if root else Path.home() / ".cache" / "sinelab"
+    base = Path(root) if root else Path(platformdirs.user_cache_dir("sinelab", appauthor=False))
     return base / "kernels"
 
 
@@ -169,11 +180,9 @@ def kernel_for(prog, gated: bool):
     folder = cache_dir()
     path = folder / f"{name}.py"
     src = _source(prog, gated, "kernel")
-    if not path.is_file() or path.read_text() != src:
+    if not path.is_file() or path.read_text(encoding="utf-8") != src:
         folder.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(src)
-        os.replace(tmp, path)
+        write_atomically(path, src, parameter="kernel cache")
     spec = importlib.util.spec_from_file_location(f"sinelab_kernels.{name}", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module

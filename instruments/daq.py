@@ -53,7 +53,7 @@ module is the only one that imports ``nidaqmx``, and only when an instrument is 
 
 **Layout.** The config dataclasses and their checks (:class:`AnalogOutput`,
 :class:`AnalogInput`, :class:`DAQConfig`, ``TERMINALS``, the ``MAX_*`` bounds) live in
-:mod:`sinelab.instruments.daq_config` and are re-exported here; this module holds the
+:mod:`sinelab.instruments.daq_config` (import them from there); this module holds the
 driver loading, :func:`list_devices` and the :class:`DAQ` instrument.
 """
 
@@ -69,13 +69,6 @@ from sinelab.data.errors import ConfigError
 
 from sinelab.instruments.base import Channel, InstrumentBase, InstrumentError, InstrumentUnavailable, Record
 from sinelab.instruments.daq_config import TERMINALS, DAQConfig
-from sinelab.instruments.daq_config import (  # noqa: F401  (re-exported)
-    MAX_LEAD_S,
-    MAX_RANGE_V,
-    MAX_SAMPLE_RATE_HZ,
-    AnalogInput,
-    AnalogOutput,
-)
 
 #: a block whose input peaks at or above this fraction of range_v is flagged clipped
 CLIP_FRACTION = 0.99

@@ -4,7 +4,7 @@ Holds :class:`AnalogOutput`, :class:`AnalogInput` and :class:`DAQConfig` (with
 :meth:`DAQConfig.from_table`), the terminal names and the sanity bounds. Nothing here needs
 the NI-DAQmx driver or the ``nidaqmx`` package, so a config is validated (and its errors
 reported) before the driver is loaded. The config format, the streaming and the driver are
-described in :mod:`sinelab.instruments.daq`, which re-exports these names.
+described in :mod:`sinelab.instruments.daq`, which uses these names.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from sinelab.data.errors import ConfigError
-from sinelab.data.validate import Section
+from sinelab.data.validate import Section, check_name
 
 from sinelab.instruments.base import Channel, InstrumentBase, Record
 from sinelab.instruments.models import (DiscreteTF, Nonlinearity, TransferFunction, discretise_tustin,
@@ -536,13 +536,16 @@ def loop_from_config(config: Mapping[str, Any]) -> LoopInstrument:
     for sig, v in dict(sec.raw("limits", {})).items():
         if isinstance(v, Mapping):
             lv = Section(v, f"instrument.limits.{sig}")
-            limits.append(Limit(sig, float(lv.number("limit", gt=0)), lv.string("flag", "saturated")))
+            limit = float(lv.number("limit", gt=0))
+            flag = check_name(lv.string("flag", "saturated"), f"instrument.limits.{sig}.flag")
+            limits.append(Limit(sig, limit, flag))
             lv.finish()
         else:
             ls = Section({sig: v}, "instrument.limits")
             limits.append(Limit(sig, float(ls.number(sig, gt=0))))
     alarms = []
     for flag, v in dict(sec.raw("alarms", {})).items():
+        check_name(flag, f"instrument.alarms.{flag}")
         av = Section(v, f"instrument.alarms.{flag}")
         alarms.append(Alarm(flag, av.string("signal"), float(av.number("threshold", gt=0))))
         av.finish()
@@ -560,7 +563,7 @@ def loop_from_config(config: Mapping[str, Any]) -> LoopInstrument:
         raise ConfigError(f"instrument.gates = {gates!r}: must be a list of signal names")
     full_scale = sec.raw("full_scale", {})
     sec.finish()
-    loop = Loop(name="sim:loop", inputs=tuple(inputs), blocks=tuple(blocks),
+    loop = Loop(name=LoopInstrument.kind, inputs=tuple(inputs), blocks=tuple(blocks),
                 junctions=tuple(junctions), nonlinearity=nle, noise=noise, limits=tuple(limits),
                 alarms=tuple(alarms), units=dict(units), record=record, gates=tuple(gates))
     return LoopInstrument(loop, fs, seed=seed, full_scale=full_scale)
@@ -571,7 +574,7 @@ def loop_config(loop: Loop, sample_rate_hz: float, seed: int = 0) -> dict[str, A
     (the inverse of :func:`loop_from_config`; numbers are written exactly)."""
     nle = loop.nonlinearity
     table: dict[str, Any] = {
-        "kind": "sim:loop",
+        "kind": LoopInstrument.kind,
         "sample_rate_hz": float(sample_rate_hz),
         "inputs": list(loop.inputs),
         "seed": int(seed),

@@ -59,7 +59,7 @@ class LTIInstrument(InstrumentBase):
             poles = ", ".join(f"{p:.4g}" for p in tf.poles() if p.real >= 0)
             raise ConfigError(
                 f"instrument.denominator: poles {poles} are not in the open left half-plane; "
-                "sim:lti simulates stable systems only"
+                f"{self.kind} simulates stable systems only"
             )
         self.tf = tf
         self.sample_rate_hz = float(sample_rate_hz)
@@ -131,7 +131,7 @@ class LTIInstrument(InstrumentBase):
         tf = self.tf
         if isinstance(tf, ModalSystem):
             tf = tf.transfer_function()
-        return Loop(name="sim:lti", inputs=("x",), blocks=(Block("H", "x", "y", tf, "zoh"),),
+        return Loop(name=self.kind, inputs=("x",), blocks=(Block("H", "x", "y", tf, "zoh"),),
                     units={"x": self.channels[0].unit, "y": self.channels[1].unit},
                     record=(("x", "x"), ("y", "y")))
 

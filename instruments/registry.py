@@ -1,7 +1,10 @@
 """Choose an instrument backend by its ``kind`` string.
 
-Backends are imported only when opened, so a hardware driver that is missing on this
-machine costs nothing until someone asks for it.
+:data:`KINDS` is the one list of instrument kinds; :data:`SIMULATED_KINDS` are those whose
+instruments simulate a loop (``kind`` starting with ``"sim:"``: ``.loop`` and ``.program``
+are set, so predictions, margins and the simulated campaign executors accept them); the
+others are hardware. Backends are imported only when opened, so a hardware driver that is
+missing on this machine costs nothing until someone asks for it.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from typing import Any, Callable, Mapping
 
 from sinelab.data.errors import ConfigError
 
-from sinelab.instruments.base import Instrument
+from sinelab.instruments.base import SIMULATED_PREFIX, Instrument
 
 
 def _lti(config: Mapping[str, Any]) -> Instrument:
@@ -51,6 +54,8 @@ KINDS: dict[str, Callable[[Mapping[str, Any]], Instrument]] = {
     "soundcard": _soundcard,
     "daq": _daq,
 }
+#: the kinds that simulate a loop (every instrument of theirs has ``loop`` and ``program``)
+SIMULATED_KINDS: tuple[str, ...] = tuple(k for k in KINDS if k.startswith(SIMULATED_PREFIX))
 
 
 def _kind(config: Mapping[str, Any]) -> str:

@@ -26,7 +26,8 @@ from sinelab.data.errors import ConfigError, SinelabError
 from sinelab.data.validate import parse_toml
 from sinelab.instruments import daq, open_instrument
 from sinelab.instruments.base import InstrumentUnavailable
-from sinelab.instruments.daq import DAQ, AnalogInput, AnalogOutput, DAQConfig
+from sinelab.instruments.daq import DAQ
+from sinelab.instruments.daq_config import AnalogInput, AnalogOutput, DAQConfig
 from sinelab.sweep.cli.app import main
 
 EXAMPLE = Path(daq.__file__).resolve().parent.parent / "data" / "examples" / "daq-example.toml"
