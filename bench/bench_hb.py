@@ -70,8 +70,8 @@ def main():
     ap.add_argument("--sim-repeats", type=int, default=1)
     ap.add_argument("--points", type=int, default=200)
     args = ap.parse_args()
-    from sinelab.identify.hb.predict import predict_plan_hb
     from sinelab.identify.df.predict import predict_plan
+    from sinelab.identify.hb.predict import predict_plan_hb
     from sinelab.instruments import open_instrument
     from sinelab.sweep.measure import run_config
 
@@ -90,8 +90,9 @@ def main():
     print(f"  DF  predict_plan:          {t_df / n * 1e3:8.3f} ms per point")
     hb = {}
     for h in (5, 9, 25, 50):
-        t, res = median_time(lambda h=h: [predict_plan_hb(inst, p, r, harmonics=h) for p, r in plans],
-                       args.repeats)
+        t, res = median_time(
+            lambda h=h: [predict_plan_hb(inst, p, r, harmonics=h) for p, r in plans],
+            args.repeats)
         iters = [s.iterations for _, sols in res for s in sols]
         ok = all(s.converged for _, sols in res for s in sols)
         hb[h] = t

@@ -1,4 +1,4 @@
-"""Measured versus predicted frequency responses, and the measured describing function.
+"""Measured versus predicted frequency responses, and where the describing function holds.
 
 :func:`compare` sets a measured sweep against a prediction (any two
 :class:`~sinelab.data.frf.FRFDataset`, usually ``kind = "measurement"`` and
@@ -43,9 +43,11 @@ whose THD is not known (NaN: harmonics not recorded or above Nyquist) is not val
 Invalid points are counted (``n_invalid_df``) and, with ``exclude_invalid_df=True``, left
 out of the summaries.
 
-:func:`sinelab.identify.df.measured.measured_df` gives the describing function measured from the nonlinearity's input
-and output channels, :func:`~sinelab.identify.df.measured.df_error` its difference from the closed form ``N(a)`` of a
-:class:`~sinelab.instruments.models.Nonlinearity`.
+:func:`sinelab.identify.df.measured.measured_df` gives the describing function measured
+from the nonlinearity's input and output channels,
+:func:`~sinelab.identify.df.measured.df_error` its difference from the closed form ``N(a)``
+of a :class:`~sinelab.instruments.models.Nonlinearity` (that module uses the checks
+:func:`check_thd_max` and :func:`dataset_channel` of this one).
 """
 
 from __future__ import annotations
@@ -120,14 +122,17 @@ class DFValidity:
         return int(np.count_nonzero(~self.valid))
 
 
-def _check_thd_max(thd_max) -> float:
+def check_thd_max(thd_max) -> float:
+    """``thd_max`` as a float if it is a number > 0, else a ConfigError naming it."""
     if isinstance(thd_max, bool) or not isinstance(thd_max, (int, float)) \
             or not (np.isfinite(thd_max) and thd_max > 0):
         raise ConfigError(f"thd_max = {thd_max!r}: must be a number > 0 (ratio, e.g. 0.1)")
     return float(thd_max)
 
 
-def _channel(dataset: FRFDataset, name: str, what: str):
+def dataset_channel(dataset: FRFDataset, name: str, what: str):
+    """``dataset.channels[name]``, or a ConfigError naming the parameter ``what`` that gave
+    ``name`` and listing the sweep's channels."""
     try:
         return dataset.channels[name]
     except KeyError:
@@ -149,13 +154,13 @@ def df_validity(dataset: FRFDataset, channel: str | None = None, *,
     thd_max : float
         Points with ``thd < thd_max`` are valid (default :data:`DF_THD_MAX`).
     """
-    thd_max = _check_thd_max(thd_max)
+    thd_max = check_thd_max(thd_max)
     n = len(dataset)
     if channel is None:
         channel = next((c for c in ("phi_in", "e") if c in dataset.channels), None)
         if channel is None:
             return DFValidity(None, np.full(n, np.nan), thd_max, np.ones(n, dtype=bool))
-    thd = np.asarray(_channel(dataset, channel, "df_channel").thd, dtype=float)
+    thd = np.asarray(dataset_channel(dataset, channel, "df_channel").thd, dtype=float)
     with np.errstate(invalid="ignore"):
         valid = thd < thd_max
     return DFValidity(channel, thd.copy(), thd_max, valid)

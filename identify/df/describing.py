@@ -22,7 +22,10 @@ Two linear models of the blocks: ``"discrete"``, the simulator's exact discrete-
 blocks (what a simulated sweep measures), and ``"continuous"``, the continuous transfer
 functions (the paper's way); a ``zoh`` block's continuous model includes the hold's half
 sample of delay ``exp(-s T/2)``, so the CD drive's continuous loop carries the paper's
-full two-sample delay.
+full two-sample delay. :data:`LINEAR_MODELS` names them and :func:`check_linear_model`
+checks a choice of them for every module of :mod:`sinelab.identify` (describing
+functions, harmonic balance, Floquet stability, the fits); :func:`block_response` is one
+block's response in either.
 """
 
 from __future__ import annotations
@@ -39,6 +42,17 @@ from sinelab.data.frf import ResponseSpec
 GRID_PER_DECADE = 60
 #: the grid spans this many decades around the linear amplitudes
 GRID_MARGIN_DECADES = 4
+#: the linear models of a loop's blocks: the simulator's exact discrete blocks, or the
+#: continuous transfer functions
+LINEAR_MODELS = ("discrete", "continuous")
+
+
+def check_linear_model(value, parameter: str = "model") -> str:
+    """``value`` if it is one of :data:`LINEAR_MODELS`, else a ConfigError naming
+    ``parameter`` (the caller's Python parameter: ``model``, ``kind``, ``model_kind``)."""
+    if not isinstance(value, str) or value not in LINEAR_MODELS:
+        raise ConfigError(f"{parameter} = {value!r}: must be 'discrete' or 'continuous'")
+    return value
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,13 +115,28 @@ class LinearisedLoop:
         return s0 + sw * w[..., None]
 
 
-def _block_response(block, program, f, model: str) -> np.ndarray:
+def block_response(block, program, f, model: str) -> np.ndarray:
+    """A loop block's frequency response at ``f`` (Hz) in the linear ``model``: the
+    program's discrete block, or the continuous transfer function (a ``zoh`` block with the
+    hold's half sample of delay)."""
     if model == "discrete":
         return program.discrete[block.name].freqresp(f)
     h = block.tf.freqresp(f)
     if block.method == "zoh":
         h = h * np.exp(-1j * np.pi * f / program.sample_rate_hz)
     return h
+
+
+def zero_nonlinearity_loop(loop, excitation: str):
+    """``loop`` (which has no nonlinearity) with a zero one, ``__w__ = 0`` fed from the
+    excitation, so that it is cut open and solved like a Lur'e loop: with a zero
+    describing function the only solution is the linear response."""
+    from dataclasses import replace
+
+    from sinelab.instruments.loop import NonlinearElement
+    from sinelab.instruments.models import DeadZone
+
+    return replace(loop, nonlinearity=NonlinearElement(excitation, "__w__", DeadZone(0.0, 0.0)))
 
 
 def linearise(loop, program, frequency_hz, *, excitation: str, model: str = "discrete"):
@@ -123,8 +152,7 @@ def linearise(loop, program, frequency_hz, *, excitation: str, model: str = "dis
         The input signal driven (``"i"``).
     model : {"discrete", "continuous"}
     """
-    if model not in ("discrete", "continuous"):
-        raise ConfigError(f"model = {model!r}: must be 'discrete' or 'continuous'")
+    check_linear_model(model)
     if loop.nonlinearity is None:
         raise ConfigError(f"loop {loop.name!r} has no nonlinearity to describe")
     if excitation not in loop.inputs:
@@ -142,7 +170,7 @@ def linearise(loop, program, frequency_hz, *, excitation: str, model: str = "dis
         if s == excitation:
             rhs[:, idx[s], 0] = 1.0
     for b in loop.blocks:
-        m[:, idx[b.output], idx[b.input]] -= _block_response(b, program, f, model)
+        m[:, idx[b.output], idx[b.input]] -= block_response(b, program, f, model)
     for j in loop.junctions:
         for sig, coef in j.terms:
             m[:, idx[j.output], idx[sig]] -= coef

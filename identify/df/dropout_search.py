@@ -10,7 +10,9 @@ until ``hi/lo - 1 < rtol``; the reported level is ``sqrt(lo hi)``, within ``rtol
 boundary the simulation draws -- if it is unique: a loop with a jump phenomenon can have
 more than one, and the bisection then finds one of them.
 
-Used through :func:`sinelab.identify.df.dropout.search_dropout` (re-exported there).
+The first guesses are the predicted levels
+(:func:`sinelab.identify.df.dropout_prediction.predicted_dropout`); a study runs both
+(:func:`sinelab.identify.df.dropout.run_dropout`).
 """
 
 from __future__ import annotations
@@ -25,23 +27,15 @@ from sinelab.data.errors import ConfigError, SinelabError
 from sinelab.data.validate import check_number
 from sinelab.instruments.base import MAX_FREQUENCY_RATIO
 
+from sinelab.identify.df.dropout_prediction import frequencies, predicted_dropout
+
 #: instrument flag -> dropout limit it stands for
 FLAG_LIMITS = {"track_loss": "track", "saturated": "saturation"}
-#: highest excitation frequency as a fraction of the sample rate (as for sweeps)
 #: widening factor and most widening steps when a bracket end is on the wrong side
 WIDEN = 4.0
 MAX_WIDEN = 15
 #: samples per run() call in the steady part (at least one period)
 CHUNK_SAMPLES = 8192
-
-
-def frequencies(frequency_hz, what: str = "frequency_hz") -> np.ndarray:
-    """One or more frequencies > 0 (Hz) as a 1-D float array."""
-    f = np.atleast_1d(np.asarray(frequency_hz, dtype=float))
-    if f.ndim != 1 or f.size == 0 or not np.all(np.isfinite(f)) or not np.all(f > 0):
-        raise ConfigError(f"{what} = {np.asarray(frequency_hz).tolist()!r}: must be one or more "
-                          "frequencies > 0 (Hz)")
-    return f
 
 
 @dataclass(frozen=True)
@@ -169,8 +163,6 @@ class _Trials:
 
 
 def _guesses(inst, f: np.ndarray) -> np.ndarray:
-    from sinelab.identify.df.dropout import predicted_dropout
-
     model = getattr(inst, "model", None)
     if model is not None and hasattr(model, "nonlinearity"):
         try:

@@ -17,7 +17,7 @@ import numpy as np
 from sinelab.data.errors import ConfigError
 from sinelab.data.frf import FRFDataset
 
-from sinelab.identify.compare import DF_THD_MAX, _channel, _check_thd_max, quality_flags
+from sinelab.identify.compare import DF_THD_MAX, check_thd_max, dataset_channel, quality_flags
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,9 +158,9 @@ def measured_df(dataset: FRFDataset, input: str = "phi_in", output: str = "phi_o
     thd_max : float
         THD limit of the input for :attr:`MeasuredDF.valid` (default 0.1).
     """
-    thd_max = _check_thd_max(thd_max)
-    cin = _channel(dataset, input, "input")
-    cout = _channel(dataset, output, "output")
+    thd_max = check_thd_max(thd_max)
+    cin = dataset_channel(dataset, input, "input")
+    cout = dataset_channel(dataset, output, "output")
     n, un = dataset.ratio(output, input)
     thd = np.asarray(cin.thd, dtype=float).copy()
     with np.errstate(invalid="ignore"):

@@ -1,15 +1,16 @@
 """A fitted model's responses at the measured points, stored like predictions.
 
-``sweep fit ... --curves FIT.h5`` writes, for every measured sweep the fit used, a sweep
-``NAME-fit`` in the file: the fitted model evaluated at the sweep's frequencies and
-excitation amplitudes, in the layout of the measurement (group attribute ``kind =
-"prediction"``, ``method = "fit"``). ``sweep report IN.h5 FIT.h5`` then draws it as a
-further predicted curve beside the describing-function prediction ``NAME-pred``.
+:func:`write_fit_curves` (``sweep fit ... --curves FIT.h5``) writes, for every measured
+sweep the fit used, a sweep ``NAME-fit``: the fitted model evaluated at the sweep's
+frequencies and excitation amplitudes, in the layout of the measurement (group attribute
+``kind = "prediction"``, ``method = "fit"``). ``sweep report IN.h5 FIT.h5`` then draws it
+as a further predicted curve beside the describing-function prediction ``NAME-pred``.
 
-- A fit of the drive's physical parameters (:class:`~.fit_result.FitResult`): the sweep's
-  own instrument parameters with the fitted ones replaced, predicted with the
-  describing-function machinery of :mod:`.predict` (every channel and response).
-- A rational fit (:class:`~.rational.RationalFit`): only the fitted response.
+- A fit of the drive's physical parameters (:class:`~sinelab.identify.fit.result.FitResult`):
+  the sweep's own instrument parameters with the fitted ones replaced, predicted with
+  :func:`sinelab.identify.df.predict.predict_plan` (every channel and response).
+- A rational fit (:class:`~sinelab.identify.fit.rational.RationalFit`): only the fitted
+  response.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def model_instrument(ds: FRFDataset, fit) -> dict[str, Any]:
     """The simulated drive of a fit for sweep ``ds``: the sweep's own parameters (its
     excitation-independent settings such as alpha and delta) with the fitted ones
     replaced; a sweep without stored drive parameters (hardware) gets all of the fit's."""
-    from sinelab.identify.fit.plant import sweep_parameters
+    from sinelab.identify.fit.params import sweep_parameters
 
     own, _ = sweep_parameters(ds)
     values = {k: v["value"] for k, v in own.items()} if own else dict(fit.fixed)
@@ -100,11 +101,13 @@ def fit_curve(ds: FRFDataset, fit, *, response: str | None = None) -> tuple[list
 
 def write_fit_curves(output, datasets: Sequence[FRFDataset], fit, *, response: str | None = None,
                      source: str = "", overwrite: bool = False) -> list[str]:
-    """Write ``NAME-fit`` for every dataset into a new file ``output`` (atomically: a
-    failure leaves no file); returns the names written."""
+    """Write ``NAME-fit`` for every dataset into a new file ``output`` (in one piece: a
+    failure leaves no file; an existing one only with ``overwrite``); returns the names
+    written."""
     from dataclasses import replace
 
-    from sinelab.data.store import ChannelInfo, SweepLayout, write_atomically
+    from sinelab.data.atomic import atomic_path
+    from sinelab.data.store import ChannelInfo, Store, SweepLayout
 
     from sinelab.identify.df.predict import PREDICTION_EXTRA
 
@@ -122,14 +125,13 @@ def write_fit_curves(output, datasets: Sequence[FRFDataset], fit, *, response: s
             layout = replace(layout, extra=PREDICTION_EXTRA)
         items.append((ds, points, layout))
     out = Path(output)
-    if not out.parent.is_dir():
-        raise ConfigError(f"--curves {str(out)!r}: folder {str(out.parent)!r} does not exist")
     if out.exists() and not overwrite:
-        raise ConfigError(f"--curves {str(out)!r}: exists; use --force to replace it")
+        raise ConfigError(f"output = {str(out)!r}: exists; use overwrite=True to replace it")
     model = getattr(fit, "model", None) or f"rational ({getattr(fit, 'domain', 's')})"
     summary = json.dumps(_fit_summary(fit), default=float)
 
-    def write(store) -> None:
+    with atomic_path(out, parameter="output", placeholder=False) as tmp, \
+            Store(tmp, "w") as store:
         for ds, points, layout in items:
             attrs = {"kind": "prediction", "method": "fit", "model": str(model),
                      "fit_json": summary, "fit_source": str(source), "fitted_sweep": ds.name,
@@ -141,8 +143,6 @@ def write_fit_curves(output, datasets: Sequence[FRFDataset], fit, *, response: s
             for p in points:
                 w.append(p)
             w.finish("complete")
-
-    write_atomically(out, write)
     return [ds.name + FIT_SUFFIX for ds, _, _ in items]
 
 

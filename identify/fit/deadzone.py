@@ -17,13 +17,14 @@ beyond its intervals.
 
 ``method = "harmonic"``: exact at the nonlinearity. The periodic input ``x(theta) = dc +
 sum_k Im(X_k e^{jk theta})`` is rebuilt from its measured harmonics on
-:data:`GRID_SAMPLES` samples of a period, the trial dead zone applied, and the Fourier
-coefficients of its output (orders 1 .. H+1 below Nyquist) compared with the measured
-harmonics ``W_k`` of the nonlinearity's output, real and imaginary parts over
-``u_W / sqrt 2``. Input noise smooths the dead zone the harmonics see: the model is
-``E phi(x + n)``, ``n`` Gaussian of RMS ``input_noise_rms`` or else the input channel's
-residual RMS at each point (without it the drive's 1 nm sensor noise biases ``delta`` by
--0.2 %). It needs, found from the instrument's record unless ``channels`` names them:
+:data:`~sinelab.identify.fit.deadzone_harmonic.GRID_SAMPLES` samples of a period, the trial
+dead zone applied, and the Fourier coefficients of its output (orders 1 .. H+1 below
+Nyquist) compared with the measured harmonics ``W_k`` of the nonlinearity's output, real
+and imaginary parts over ``u_W / sqrt 2``. Input noise smooths the dead zone the
+harmonics see: the model is ``E phi(x + n)``, ``n`` Gaussian of RMS ``input_noise_rms`` or
+else the input channel's residual RMS at each point (without it the drive's 1 nm sensor
+noise biases ``delta`` by -0.2 %). It needs, found from the instrument's record unless
+``channels`` names them:
 
 * the nonlinearity's input channel (``phi_in``, else ``e`` on the CD drive);
 * its output channel (``phi_out``), used with its own uncertainty; or else a channel fixed
@@ -32,7 +33,8 @@ residual RMS at each point (without it the drive's 1 nm sensor noise biases ``de
   ``B = C_nom C_add`` from the loop's blocks at ``k f`` (``kind = "discrete"``: exactly
   what the simulator runs). The input's noise cancels from that ``W_k``, so the propagated
   uncertainty (used for a first fit) is far too large; the fit is repeated with the one a
-  recorded output would have had (:func:`_derived_sigma`) at the estimate.
+  recorded output would have had
+  (:func:`~sinelab.identify.fit.deadzone_harmonic.derived_sigma`) at the estimate.
 
 What it leaves approximate: the input's harmonics the sweep did not record (the nominal
 drive's ``delta`` comes out +0.15 % off with ``integration.harmonics = 4``, within 0.02 %
@@ -44,9 +46,14 @@ Points are left out when unsettled or flagged (``saturated``, ``track_loss``, ..
 by the start values; estimates, covariance and 95 % intervals from
 :func:`~sinelab.identify.fit.result.estimates_from_jacobian`.
 
+Each sweep is rebuilt from what its file holds: the instrument and the responses from its
+stored config (the sweep's ``config_json``), the points (their frequencies, amplitudes and
+order) from the measurement itself.
+
 The harmonic method's machinery (the dead zone's harmonics, the measured harmonics, their
-residuals) is in :mod:`.fit_nl_harmonic`; this module holds the sweeps' preparation, the
-describing-function method and the driver :func:`fit_nonlinearity`.
+residuals) is :mod:`sinelab.identify.fit.deadzone_harmonic`'s; this module holds the
+sweeps' preparation, the describing-function method and the driver
+:func:`fit_nonlinearity`.
 """
 
 from __future__ import annotations
@@ -54,18 +61,19 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, replace
+from types import SimpleNamespace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from sinelab.data.errors import ConfigError
-from sinelab.data.frf import FRFDataset
+from sinelab.data.frf import FRFDataset, parse_responses
+from sinelab.instruments.base import require_loop
 
-from sinelab.identify.fit.deadzone_harmonic import (_dead_zone_harmonics, _derived_sigma, _harmonic_data,
-                              _harmonic_residuals, _input_channel)
-# re-exported: the tests and the module docstring's references
-from sinelab.identify.fit.deadzone_harmonic import GRID_SAMPLES, HARMONIC_SIGMA_FLOOR  # noqa: F401
-from sinelab.identify.fit.deadzone_harmonic import nonlinearity_harmonics  # noqa: F401  (re-exported)
+from sinelab.identify.df.describing import check_linear_model
+from sinelab.identify.fit.deadzone_harmonic import (dead_zone_harmonics, derived_sigma,
+                                                    harmonic_data, harmonic_residuals,
+                                                    input_channel)
 from sinelab.identify.fit.result import FitResult, estimates_from_jacobian
 
 MODEL = "cd-drive-nonlinearity"
@@ -89,7 +97,7 @@ class _Sweep:
     table: dict                      # instrument table, overrides applied
     loop: Any
     program: Any
-    plan: Any                        # the sweep's plan, cut to the points measured
+    plan: Any                        # the measured points, as a plan (_measured_plan)
     responses: tuple                 # the config's ResponseSpecs
     used: np.ndarray                 # bool (n,): points that enter the fit
     n_flagged: int
@@ -123,13 +131,39 @@ def _with_overrides(table: Mapping[str, Any], parameters: Mapping[str, Any]) -> 
     return out
 
 
+def _stored_config(ds: FRFDataset) -> Mapping[str, Any]:
+    """The sweep's config as its file stores it (``config_json``), parsed."""
+    raw = ds.metadata.get("config_json")
+    if not raw:
+        raise ConfigError(f"sweep {ds.name!r}: has no config_json; the fit rebuilds "
+                          "each sweep's instrument and responses from it")
+    try:
+        config = json.loads(raw)
+    except ValueError:
+        raise ConfigError(f"sweep {ds.name!r}: its config_json is not JSON") from None
+    if not isinstance(config, Mapping) or not isinstance(config.get("instrument"), Mapping):
+        raise ConfigError(f"sweep {ds.name!r}: its config_json has no [instrument] table")
+    return config
+
+
+def _measured_plan(ds: FRFDataset, config: Mapping[str, Any]) -> SimpleNamespace:
+    """What :func:`~sinelab.identify.df.predict.predict_plan` needs of a plan, from the
+    measured points themselves (frequencies, amplitudes, measuring order), so a partial
+    sweep is fitted at the points it has."""
+    excitation = config.get("excitation")
+    channel = ds.metadata.get("excitation_channel") or (
+        excitation.get("channel", "") if isinstance(excitation, Mapping) else "")
+    return SimpleNamespace(
+        name=ds.name, frequency_hz=np.asarray(ds.frequency_hz, dtype=float),
+        amplitude=np.asarray(ds.amplitude, dtype=float), excitation_channel=str(channel),
+        integration=SimpleNamespace(harmonics=max(int(np.size(ds.harmonics)) - 1, 0)))
+
+
 def _prepare(datasets, parameters, thd_max, method, response) -> list[_Sweep]:
     from sinelab.instruments import open_instrument
     from sinelab.instruments.models import DeadZone
-    from sinelab.sweep.config import config_from_table
 
     from sinelab.identify.compare import quality_flags
-    from sinelab.identify.df.predict import loop_of
 
     datasets = [datasets] if isinstance(datasets, FRFDataset) else list(datasets)
     if not datasets:
@@ -142,48 +176,36 @@ def _prepare(datasets, parameters, thd_max, method, response) -> list[_Sweep]:
         if not isinstance(ds, FRFDataset):
             raise ConfigError(f"datasets: {type(ds).__name__} is not an FRFDataset (read "
                               "sweeps with sinelab.data.store.read_sweep)")
-        raw = ds.metadata.get("config_json")
-        if not raw:
-            raise ConfigError(f"sweep {ds.name!r}: has no config_json; the fit rebuilds "
-                              "each sweep's plan and instrument from it")
-        cfg = config_from_table(json.loads(raw))
-        table = _with_overrides(cfg.instrument, parameters or {})
-        loop, program = loop_of(open_instrument(table))
+        config = _stored_config(ds)
+        table = _with_overrides(config["instrument"], parameters or {})
+        loop, program = require_loop(open_instrument(table))
         nle = loop.nonlinearity
         if nle is None or not isinstance(nle.nonlinearity, DeadZone):
             what = "none" if nle is None else type(nle.nonlinearity).__name__
             raise ConfigError(f"sweep {ds.name!r}: instrument.kind = {table.get('kind')!r} "
                               f"has nonlinearity {what}; fit_nonlinearity needs a dead zone "
                               "(alpha, delta)")
-        plans = cfg.plans()
-        plan = next((p for p in plans if p.name == ds.name), None)
-        if plan is None:
-            d = ds.metadata.get("direction")
-            plan = next((p for p in plans if p.direction == d), plans[0])
+        responses = parse_responses(config.get("responses", {}))
+        plan = _measured_plan(ds, config)
         n = len(ds)
-        if n > len(plan.points) or not np.allclose(plan.frequency_hz[:n], ds.frequency_hz,
-                                                   rtol=1e-9, atol=0.0):
-            raise ConfigError(f"sweep {ds.name!r}: its frequencies are not those of its "
-                              "config's plan")
-        plan = replace(plan, points=plan.points[:n])
         if method == "describing-function":
             ds.response(response)
-            if response not in {r.name for r in cfg.responses}:
+            if response not in {r.name for r in responses}:
                 raise ConfigError(f"response = {response!r}: not in the config of sweep "
                                   f"{ds.name!r}; responses: "
-                                  + ", ".join(r.name for r in cfg.responses))
+                                  + ", ".join(r.name for r in responses))
         bad = np.zeros(n, dtype=bool)
         for v in quality_flags(ds, ignore=IGNORED_FLAGS).values():
             bad |= v
         used = ~bad
         n_thd = 0
         if thd_max is not None:
-            thd = np.asarray(ds.channels[_input_channel(ds, loop, program, None)].thd, float)
+            thd = np.asarray(ds.channels[input_channel(ds, loop, program, None)].thd, float)
             with np.errstate(invalid="ignore"):
                 high = ~(thd <= thd_max)
             n_thd = int(np.sum(high & used))
             used &= ~high
-        sweeps.append(_Sweep(ds.name, ds, table, loop, program, plan, tuple(cfg.responses),
+        sweeps.append(_Sweep(ds.name, ds, table, loop, program, plan, tuple(responses),
                              used, int(bad.sum()), n_thd))
     return sweeps
 
@@ -242,8 +264,7 @@ def _check_arguments(free, method, kind, parameters, channels, input_noise_rms):
     if method not in METHODS:
         raise ConfigError(f"method = {method!r}: must be one of "
                           + ", ".join(repr(m) for m in METHODS))
-    if kind not in ("discrete", "continuous"):
-        raise ConfigError(f"kind = {kind!r}: must be 'discrete' or 'continuous'")
+    check_linear_model(kind, "kind")
     if parameters is not None and not isinstance(parameters, Mapping):
         raise ConfigError(f"parameters = {parameters!r}: must be a mapping of instrument keys")
     if channels is not None:
@@ -355,7 +376,7 @@ def fit_nonlinearity(datasets: Sequence[FRFDataset] | FRFDataset, *,
         responses = (response,)
         info["source"] = f"{response} against its DF prediction ({kind} blocks)"
     else:
-        hds = _harmonic_data(sweeps, channels, kind, input_noise_rms)
+        hds = harmonic_data(sweeps, channels, kind, input_noise_rms)
 
         def run(hds, z_init):
             memo: dict[bytes, tuple] = {}
@@ -364,7 +385,7 @@ def fit_nonlinearity(datasets: Sequence[FRFDataset] | FRFDataset, *,
                 key = np.asarray(z, float).tobytes()
                 if key not in memo:
                     memo.clear()
-                    memo[key] = _harmonic_residuals(hds, values_of(z), free, scale)
+                    memo[key] = harmonic_residuals(hds, values_of(z), free, scale)
                 return memo[key]
 
             return least_squares(lambda z: both(z)[0], z_init, jac=lambda z: both(z)[1], **lsq)
@@ -374,12 +395,12 @@ def fit_nonlinearity(datasets: Sequence[FRFDataset] | FRFDataset, *,
         res = run(hds, z0)
         for _ in range(2 if any(hd.derived for hd in hds) else 0):
             v = values_of(res.x)
-            hds = [_derived_sigma(hd, v["alpha"], v["delta"]) for hd in hds]
+            hds = [derived_sigma(hd, v["alpha"], v["delta"]) for hd in hds]
             res = run(hds, res.x)
         v = values_of(res.x)
         ratio = []                  # fundamental of w, model / measured, well above noise
         for hd in hds:
-            f1 = _dead_zone_harmonics(hd.xt, 1, v["alpha"], v["delta"], hd.noise, False)[:, 0]
+            f1 = dead_zone_harmonics(hd.xt, 1, v["alpha"], v["delta"], hd.noise, False)[:, 0]
             big = np.abs(hd.w[:, 0]) > 10.0 * hd.sigma[:, 0]
             ratio.append(f1[big] / hd.w[big, 0])
         ratio = np.concatenate(ratio)

@@ -1,14 +1,12 @@
-"""The harmonic method of :func:`.fit_nonlinear.fit_nonlinearity` (see the module
-docstring there): the dead zone's output harmonics for a periodic input rebuilt from its
-measured harmonics (:func:`nonlinearity_harmonics`, noise-smoothed), the measured input and
-output harmonics of each sweep (``_harmonic_data``: the output channel, or ``w`` derived
-from a controller channel through the loop's blocks, ``_output_map``, with its
-uncertainty ``_derived_sigma``), and the weighted residuals with their Jacobian
-(``_harmonic_residuals``). Also the lookup of the nonlinearity's input channel, which the
-``thd_max`` cut of either method uses.
-
-:mod:`.fit_nonlinear` re-exports :func:`nonlinearity_harmonics`, :data:`GRID_SAMPLES` and
-:data:`HARMONIC_SIGMA_FLOOR`.
+"""The harmonic method of :func:`sinelab.identify.fit.deadzone.fit_nonlinearity` (see the
+module docstring there): the dead zone's output harmonics for a periodic input rebuilt from
+its measured harmonics (:func:`nonlinearity_harmonics`, noise-smoothed; on a sampled period
+:func:`dead_zone_harmonics`), the measured input and output harmonics of each sweep
+(:func:`harmonic_data`: the output channel, or ``w`` derived from a controller channel
+through the loop's blocks, with its uncertainty :func:`derived_sigma`), and the weighted
+residuals with their Jacobian (:func:`harmonic_residuals`). Also the lookup of the
+nonlinearity's input channel (:func:`input_channel`), which the ``thd_max`` cut of either
+method uses.
 """
 
 from __future__ import annotations
@@ -33,7 +31,9 @@ def _recorded(program, signal: str) -> list[str]:
     return [ch for ch, sig in program.record if sig == signal]
 
 
-def _input_channel(ds, loop, program, name) -> str:
+def input_channel(ds, loop, program, name) -> str:
+    """The channel of sweep ``ds`` that records the nonlinearity's input: ``name`` (the
+    caller's ``channels[0]``) if given, else the recorded one (``phi_in`` first)."""
     if name is not None:
         if name not in ds.channels:
             raise ConfigError(f"channels = ({name!r}, ...): sweep {ds.name!r} has no channel "
@@ -84,7 +84,7 @@ def nonlinearity_harmonics(x_phasors, x_dc, alpha: float, delta: float, *, noise
         raise ConfigError(f"grid = {grid!r}: must be at least {2 * n_k + 2} for {n_k} orders")
     x = _periodic(x_phasors, x_dc, grid)
     s = np.broadcast_to(np.asarray(noise_rms, dtype=float), (n_p,))
-    return _dead_zone_harmonics(x, n_k, alpha, delta, s, derivatives)
+    return dead_zone_harmonics(x, n_k, alpha, delta, s, derivatives)
 
 
 def _periodic(x_phasors, x_dc, grid: int) -> np.ndarray:
@@ -95,7 +95,7 @@ def _periodic(x_phasors, x_dc, grid: int) -> np.ndarray:
     return dc + (x_phasors @ np.exp(1j * np.outer(np.arange(1, n_k + 1), theta))).imag
 
 
-def _dead_zone_harmonics(x, n_k, alpha, delta, noise, derivatives):
+def dead_zone_harmonics(x, n_k, alpha, delta, noise, derivatives):
     """Orders 1..n_k of the (noise-smoothed) dead zone of ``x`` (P, M) sampled over one
     period; ``noise`` (P,). See :func:`nonlinearity_harmonics`."""
     grid = x.shape[1]
@@ -122,7 +122,9 @@ def _dead_zone_harmonics(x, n_k, alpha, delta, noise, derivatives):
 
 
 @dataclass(frozen=True, eq=False)
-class _HarmonicData:
+class HarmonicData:
+    """One sweep's measured harmonics at the used points, as the harmonic method fits them."""
+
     name: str
     x: np.ndarray                     # (P, K) input phasors, 0 where not recorded
     xt: np.ndarray                    # (P, GRID_SAMPLES) the periodic input over a period
@@ -136,12 +138,17 @@ class _HarmonicData:
     bound: np.ndarray | None = None   # (P, K) the propagated sigma (an upper bound)
 
 
-def _harmonic_data(sweeps, channels, kind, noise_rms) -> list[_HarmonicData]:
+def harmonic_data(sweeps, channels, kind, noise_rms) -> list[HarmonicData]:
+    """The :class:`HarmonicData` of every prepared sweep (``loop``, ``program``,
+    ``dataset``, ``used``): the nonlinearity's input and output harmonics from ``channels``
+    (or the instrument's record), ``w`` derived from a controller channel where the output
+    is not recorded (``kind`` blocks), the input noise ``noise_rms`` (None: each point's
+    residual RMS)."""
     out = []
     for s in sweeps:
         ds, loop, program, u = s.dataset, s.loop, s.program, s.used
         nle = loop.nonlinearity
-        in_name = _input_channel(ds, loop, program, None if channels is None else channels[0])
+        in_name = input_channel(ds, loop, program, None if channels is None else channels[0])
         cin = ds.channels[in_name]
         x, ux = cin.phasor[u], np.asarray(cin.uncertainty[u], float)
         rms = np.asarray(cin.noise_rms[u], float)
@@ -179,7 +186,7 @@ def _harmonic_data(sweeps, channels, kind, noise_rms) -> list[_HarmonicData]:
             sg = np.maximum(uw / np.sqrt(2.0), floor)
         sg = np.where(valid & np.isfinite(sg) & (sg > 0), sg, np.inf)
         x = np.where(valid, x, 0.0)
-        out.append(_HarmonicData(s.name, x, _periodic(x, cin.dc[u], GRID_SAMPLES), noise,
+        out.append(HarmonicData(s.name, x, _periodic(x, cin.dc[u], GRID_SAMPLES), noise,
                                  np.where(valid, w, 0.0), sg, source, **extra))
     return out
 
@@ -190,7 +197,7 @@ def _noise_level(rms: np.ndarray) -> np.ndarray:
     return np.where(ok, rms, float(np.median(rms[ok])) if np.any(ok) else 0.0)
 
 
-def _derived_sigma(hd: _HarmonicData, alpha: float, delta: float) -> _HarmonicData:
+def derived_sigma(hd: HarmonicData, alpha: float, delta: float) -> HarmonicData:
     """For ``w`` derived from a controller channel: the uncertainty a recorded output
     would have had, the demodulator's ``unit_u * residual RMS`` with the residual of ``w``
     made of the input's residual through the dead zone's noise gain
@@ -234,7 +241,7 @@ def _controller_channel(ds, loop, program, name) -> str:
 def _sources(loop, program, f, kind):
     """Responses of every signal to the nonlinearity's input (its producer removed), its
     output and the loop inputs: ``(index, S)``, S of shape (F, signals, 2 + inputs)."""
-    from sinelab.identify.df.describing import _block_response
+    from sinelab.identify.df.describing import block_response
 
     nle = loop.nonlinearity
     idx = {s: k for k, s in enumerate(loop.signals)}
@@ -246,7 +253,7 @@ def _sources(loop, program, f, kind):
         rhs[:, idx[s], j] = 1.0
     for b in loop.blocks:
         if b.output != nle.input:
-            m[:, idx[b.output], idx[b.input]] -= _block_response(b, program, f, kind)
+            m[:, idx[b.output], idx[b.input]] -= block_response(b, program, f, kind)
     for jn in loop.junctions:
         if jn.output != nle.input:
             for sig, coef in jn.terms:
@@ -275,12 +282,12 @@ def _output_map(loop, program, f, n_orders, signal, kind):
     return a.reshape(f.size, n_orders), b.reshape(f.size, n_orders)
 
 
-def _harmonic_residuals(hds, values, free, scale):
+def harmonic_residuals(hds, values, free, scale):
     """Weighted residuals (re and im of every used order) and their Jacobian in the
     scaled coordinates."""
     parts, jacs = [], []
     for hd in hds:
-        f, da, dd = _dead_zone_harmonics(hd.xt, hd.x.shape[1], values["alpha"],
+        f, da, dd = dead_zone_harmonics(hd.xt, hd.x.shape[1], values["alpha"],
                                          values["delta"], hd.noise, True)
         d = {"alpha": da, "delta": dd}
         keep = np.isfinite(hd.sigma).ravel()

@@ -1,29 +1,33 @@
-"""Input and output of the cd-drive fit (:mod:`.fit`): the measured sweeps read from a
-sinelab file (:func:`load_datasets`), each sweep's drive parameter set (the shipped drive <
-the sweep's own instrument parameters < the caller's override; :func:`sweep_parameters`,
-``_parameter_set``) and the fitted set written as a drive parameter file
-(:func:`write_parameter_file`).
+"""The cd-drive's parameter sets, for its fits: the measured sweeps read from a sinelab
+file (:func:`load_datasets`), each sweep's drive parameter set (the shipped drive < the
+sweep's own instrument parameters < the caller's override; :func:`sweep_parameters`,
+:func:`override_table`, :func:`parameter_set`) and a fitted set written as a drive
+parameter file (:func:`write_parameter_file`).
 
-The fitting itself (model, weights, optimiser) is in :mod:`.fit`, which re-exports the
-public names of this module; the module docstring there describes the parameter sets.
+The fit itself (model, weights, optimiser) is :mod:`sinelab.identify.fit.plant`, whose
+module docstring describes the parameter sets.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+import tomli_w
+from sinelab.data.atomic import write_atomically
 from sinelab.data.errors import ConfigError
 from sinelab.data.frf import FRFDataset
 from sinelab.data.store import PREDICTION_SUFFIX
 
 from sinelab.identify.fit.result import FitResult
 
-_INTEGER = ("delay_samples", "seed")
+#: the model whose parameter sets these are (:mod:`sinelab.instruments.cddrive`)
+MODEL = "cd-drive"
+#: parameters that are whole numbers
+INTEGER_PARAMETERS = ("delay_samples", "seed")
 
 
 # -- reading ---------------------------------------------------------------------------
@@ -68,7 +72,9 @@ def sweep_parameters(ds: FRFDataset) -> tuple[dict, str]:
     return {}, "shipped heertjes2006 (the sweep has no drive parameters)"
 
 
-def _override_table(parameters) -> dict[str, Any]:
+def override_table(parameters) -> dict[str, Any]:
+    """``{name: value}`` of a caller's override: None (none), a mapping of name to value
+    (or to ``{"value": ...}``), or a drive parameter file's path."""
     from sinelab.instruments.cddrive import load_parameters
 
     if parameters is None:
@@ -82,7 +88,10 @@ def _override_table(parameters) -> dict[str, Any]:
             for k, v in parameters.items()}
 
 
-def _number(where: str, value, *, positive: bool = True, integer: bool = False):
+def check_parameter_value(where: str, value, *, positive: bool = True,
+                          integer: bool = False):
+    """A parameter's value as a float (an int when ``integer``): a finite number, > 0 (or
+    >= 0 unless ``positive``), whole when ``integer``; else a ConfigError naming ``where``."""
     ok = (not isinstance(value, bool) and isinstance(value, (int, float, np.integer,
                                                               np.floating))
           and math.isfinite(float(value)))
@@ -94,7 +103,7 @@ def _number(where: str, value, *, positive: bool = True, integer: bool = False):
     return int(round(float(value))) if integer else float(value)
 
 
-def _parameter_set(ds: FRFDataset, override: Mapping[str, Any]) -> tuple[dict, dict, str]:
+def parameter_set(ds: FRFDataset, override: Mapping[str, Any]) -> tuple[dict, dict, str]:
     """``(values, table, source)`` of one sweep: shipped < sweep's own < ``override``;
     ``values`` has every parameter and ``delay_s``, ``table`` their units and provenance."""
     from sinelab.instruments.cddrive import load_parameters
@@ -113,9 +122,10 @@ def _parameter_set(ds: FRFDataset, override: Mapping[str, Any]) -> tuple[dict, d
         values[k] = v
     source += " with the given parameters" if override else ""
     for k in values:
-        values[k] = _number(f"parameters.{k}", values[k],
-                            positive=k not in ("alpha", "delta", "noise_rms", "delay_s", "seed"),
-                            integer=k in _INTEGER)
+        values[k] = check_parameter_value(
+            f"parameters.{k}", values[k],
+            positive=k not in ("alpha", "delta", "noise_rms", "delay_s", "seed"),
+            integer=k in INTEGER_PARAMETERS)
     values.setdefault("delay_s", values["delay_samples"] / values["sample_rate_hz"])
     table["delay_s"] = {"value": values["delay_s"], "unit": "s",
                         "provenance": "the plant's total delay, delay_samples / sample_rate_hz"}
@@ -123,18 +133,6 @@ def _parameter_set(ds: FRFDataset, override: Mapping[str, Any]) -> tuple[dict, d
 
 
 # -- parameter files -----------------------------------------------------------------------
-
-
-def _toml_string(s: str) -> str:
-    import json
-
-    return json.dumps(str(s), ensure_ascii=False).replace("\x7f", "\\u007f")
-
-
-def _toml_value(name: str, v) -> str:
-    if name in _INTEGER:
-        return str(int(round(float(v))))
-    return repr(float(v)) if math.isfinite(float(v)) else str(float(v))   # inf, nan
 
 
 def _fit_provenance(e, sweeps: str, how: str, what: str = "") -> str:
@@ -146,26 +144,23 @@ def write_parameter_file(result: FitResult, path, *, base=None, name: str | None
                          description: str | None = None) -> Path:
     """Write the fitted parameter set as a drive parameter file (TOML).
 
-    The format is that of ``data/drives/heertjes2006.toml`` (``name``, ``description``,
-    ``[parameters]`` of ``{value, unit, provenance}``), so ``[instrument] kind =
-    "sim:cd-drive"`` with ``parameters = "FIT.toml"`` (a path as the process sees it)
-    simulates the fitted drive. Values are ``result.values()`` exactly (floats in their
-    shortest round-trip form), also the fixed ones the sweeps had (``alpha``,
-    ``noise_rms``, ...; where they differ from the reference file, the provenance says so).
+    The content is that of ``data/drives/heertjes2006.toml`` (``name``, ``description``,
+    ``[parameters]`` of ``{value, unit, provenance}``, here written as the tables
+    ``[parameters.NAME]`` by :func:`tomli_w.dumps`, after comment lines with the fit's
+    table), so ``[instrument] kind = "sim:cd-drive"`` with ``parameters = "FIT.toml"`` (a
+    path as the process sees it) simulates the fitted drive. Values are
+    ``result.values()`` exactly (floats in their shortest round-trip form), also the fixed
+    ones the sweeps had (``alpha``, ``noise_rms``, ...; where they differ from the reference
+    file, the provenance says so).
     Units, order and the fixed parameters' provenance come from ``base`` (a parameter
     file; default: the table the fit used); fitted ones get ``"fit: value ± U95 unit (95
     %: [lo, hi]) from sweeps ..."``. A fitted ``delay_s`` is not a parameter of the file
     (the simulator's delay is whole samples): ``delay_samples`` becomes ``round(delay_s
-    fs)`` (at least 1), the fitted ``delay_s`` is in its provenance. Written through a
-    temporary file and :func:`os.replace`.
+    fs)`` (at least 1), the fitted ``delay_s`` is in its provenance. Written in one piece
+    (:func:`sinelab.data.atomic.write_atomically`).
     """
     from sinelab.instruments.cddrive import load_parameters
 
-    from sinelab.identify.fit.plant import MODEL        # .fit imports this module: at call time
-
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise ConfigError(f"path = {str(path)!r}: folder {str(path.parent)!r} does not exist")
     reference = load_parameters(base)
     if base is not None:
         import tomllib
@@ -188,36 +183,29 @@ def write_parameter_file(result: FitResult, path, *, base=None, name: str | None
     for k in list(table) + [k for k in values if k not in table]:
         if k in values and k != "delay_s":
             e, est = table.get(k, {}), result.estimates.get(k)
-            entries[k] = [values[k], (est.unit if est else "") or str(e.get("unit", "")),
-                          _fit_provenance(est, sweeps, how) if est
-                          else str(e.get("provenance", ""))]
+            entries[k] = {"value": _file_value(k, values[k]),
+                          "unit": (est.unit if est else "") or str(e.get("unit", "")),
+                          "provenance": _fit_provenance(est, sweeps, how) if est
+                          else str(e.get("provenance", ""))}
     if "delay_s" in result.estimates:
         est = result.estimates["delay_s"]
         samples = est.value * float(values["sample_rate_hz"])
         whole = max(int(round(samples)), 1)
-        entries["delay_samples"][0] = whole
-        entries["delay_samples"][2] = _fit_provenance(est, sweeps, how, "delay_s = ") + (
+        entries["delay_samples"]["value"] = whole
+        entries["delay_samples"]["provenance"] = _fit_provenance(
+            est, sweeps, how, "delay_s = ") + (
             f": {samples:.4g} samples, kept whole for the simulator: {whole}")
-    lines = ["# Drive parameters fitted by sinelab.identify.fit.plant.fit_model"]
-    lines += [f"# {line}" for line in result.table().splitlines()]
-    lines += [
-        f"name = {_toml_string(name or base_name + '-fit')}",
-        f"description = {_toml_string(description or f'{MODEL} parameters fitted to {sweeps}')}",
-        "",
-        "[parameters]",
-    ]
-    for k, (v, unit, prov) in entries.items():
-        lines.append(f"{k} = {{ value = {_toml_value(k, v)}, unit = {_toml_string(unit)}, "
-                     f"provenance = {_toml_string(prov)} }}")
-    text = "\n".join(lines) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    document = {"name": str(name or base_name + "-fit"),
+                "description": str(description or f"{MODEL} parameters fitted to {sweeps}"),
+                "parameters": entries}
+    header = ["# Drive parameters fitted by sinelab.identify.fit.plant.fit_model"]
+    header += [f"# {line}" for line in result.table().splitlines()]
+    text = "\n".join(header) + "\n" + tomli_w.dumps(document)
+    return write_atomically(path, text, parameter="path")
+
+
+def _file_value(name: str, value) -> int | float:
+    """A parameter's value as the file holds it: whole parameters as int, others float."""
+    if name in INTEGER_PARAMETERS:
+        return int(round(float(value)))
+    return float(value)

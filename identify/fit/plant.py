@@ -16,14 +16,14 @@ channels of the ratio (``e``, ``u``; ``o`` cancels) with their joint covariance,
 sweep measures at every point from its noise floor (:mod:`sinelab.sweep.uncertainty`: the
 noise enters the loop once, so the errors of ``e`` and ``u`` are correlated, and the loop
 colours it). Older files without a covariance fall back to independent channels, which
-overstates the scatter of P up to ~50x at low frequency
-(:mod:`.fit_result` does not scale them down). The output-error alternative ``u_P/|P| =
-u_e/|E|`` understates the error tenfold near the lens resonance, where ``u`` is noise
-dominated. Any other response of the sweeps (``"PS"``, ``"OL"``, ``"S"``, ...) is fitted
-through the loop: each trial rebuilds the drive's loop and predicts the sweep with
-:func:`.predict.predict_plan` at its own frequencies, amplitudes and measuring order;
-exact for ``alpha = 0``, the describing-function approximation with a dead zone (biased
-where ``e`` carries harmonics: prefer ``"P"``). Points flagged ``saturated`` or
+overstates the scatter of P up to ~50x at low frequency (:mod:`sinelab.identify.fit.result`
+does not scale them down). The output-error alternative ``u_P/|P| = u_e/|E|`` understates
+the error tenfold near the lens resonance, where ``u`` is noise dominated. Any other
+response of the sweeps (``"PS"``, ``"OL"``, ``"S"``, ...) is fitted through the loop:
+each trial rebuilds the drive's loop and predicts the sweep with
+:func:`sinelab.identify.df.predict.predict_plan` at its own frequencies, amplitudes and
+measuring order; exact for ``alpha = 0``, the describing-function approximation with a
+dead zone (biased where ``e`` carries harmonics: prefer ``"P"``). Points flagged ``saturated`` or
 ``track_loss`` are left out of these (the loop model has no saturation), not out of P.
 
 **Models.** ``kind = "discrete"`` is the simulator's exact discrete-time system: the plant
@@ -47,7 +47,8 @@ is not finite, are left out (``info["dropped"]``).
 **Optimiser.** :func:`scipy.optimize.least_squares` (trust region reflective) in
 ``x = value / start``, bounds ``> 0`` for ``m, c, k, omega_a`` and ``delay_s >= 0``
 (``>= 1/(2 fs)`` where the plant goes through the hold: the discrete model, loop fits);
-estimates, covariance and 95 % intervals from :func:`.fit_result.estimates_from_jacobian`.
+estimates, covariance and 95 % intervals from
+:func:`sinelab.identify.fit.result.estimates_from_jacobian`.
 
 **Parameter sets.** Each sweep's is the shipped drive (``heertjes2006``) overlaid with its
 own instrument parameters (``metadata["instrument"]["parameters"]`` of a ``sim:cd-drive``
@@ -56,8 +57,9 @@ first sweep's set. ``FitResult.fixed`` is the first sweep's set less the free pa
 so ``result.values()`` is a complete set (with ``delay_s`` only when free).
 
 Reading the sweeps, the parameter sets and writing the fitted set as a parameter file are
-in :mod:`.fit_io` (:func:`load_datasets`, :func:`sweep_parameters` and
-:func:`write_parameter_file` are importable from here too).
+:mod:`sinelab.identify.fit.params`' (:func:`~sinelab.identify.fit.params.load_datasets`,
+:func:`~sinelab.identify.fit.params.sweep_parameters`,
+:func:`~sinelab.identify.fit.params.write_parameter_file`).
 """
 
 from __future__ import annotations
@@ -71,16 +73,13 @@ import numpy as np
 from sinelab.data.errors import ConfigError
 from sinelab.data.frf import FRFDataset, ResponseSpec
 
-from sinelab.identify.fit.params import _number, _override_table, _parameter_set
-# re-exported: sweep/cli_fit.py, fit_curves.py and the tests import them from here
-from sinelab.identify.fit.params import PREDICTION_SUFFIX, load_datasets, sweep_parameters  # noqa: F401
-from sinelab.identify.fit.params import write_parameter_file  # noqa: F401  (re-exported)
+from sinelab.identify.df.describing import check_linear_model
+from sinelab.identify.fit.params import (MODEL, check_parameter_value, override_table,
+                                         parameter_set)
 from sinelab.identify.fit.result import FitResult, estimates_from_jacobian
 
-MODEL = "cd-drive"
 #: parameters a cd-drive fit may free, and their order
 FREE_NAMES = ("m", "c", "k", "omega_a", "delay_s")
-KINDS = ("discrete", "continuous")
 #: floor of sigma (relative: ln-magnitude and radians)
 SIGMA_FLOOR = 1e-6
 #: flags that leave a point out of a loop fit (the loop model has no saturation)
@@ -293,7 +292,7 @@ def _check_datasets(datasets) -> list[FRFDataset]:
     for d in out:
         if not isinstance(d, FRFDataset):
             raise ConfigError(f"datasets: a {type(d).__name__} is not an FRFDataset (read "
-                              "sweeps with sinelab.identify.fit.plant.load_datasets)")
+                              "sweeps with sinelab.identify.fit.params.load_datasets)")
     return out
 
 
@@ -345,7 +344,8 @@ def fit_model(datasets, *, model: str = MODEL, free=("m", "c", "k"), responses=N
     Parameters
     ----------
     datasets : FRFDataset or sequence of FRFDataset
-        Measured (or simulated) sweeps of the drive (:func:`load_datasets`).
+        Measured (or simulated) sweeps of the drive
+        (:func:`~sinelab.identify.fit.params.load_datasets`).
     model : {"cd-drive"}
     free : sequence of str
         Free parameters, any of ``m, c, k, omega_a, delay_s`` (see the module docstring).
@@ -374,21 +374,20 @@ def fit_model(datasets, *, model: str = MODEL, free=("m", "c", "k"), responses=N
 
     if model != MODEL:
         raise ConfigError(f"model = {model!r}: must be {MODEL!r}")
-    if kind not in KINDS:
-        raise ConfigError(f"kind = {kind!r}: must be 'discrete' or 'continuous'")
+    check_linear_model(kind, "kind")
     names = _names("free", free, FREE_NAMES)
     dsets = _check_datasets(datasets)
     frange = _check_range(frequency_range_hz)
     resp = _check_responses(dsets, responses)
-    override = _override_table(parameters)
-    sets = [_parameter_set(d, override) for d in dsets]
+    override = override_table(parameters)
+    sets = [parameter_set(d, override) for d in dsets]
     values0, table0, _ = sets[0]
 
     x_start = {n: values0[n] for n in names}
     for k, v in dict(start or {}).items():
         if k not in names:
             raise ConfigError(f"start.{k}: not a free parameter; free: {', '.join(names)}")
-        x_start[k] = _number(f"start.{k}", v, positive=(k != "delay_s"))
+        x_start[k] = check_parameter_value(f"start.{k}", v, positive=(k != "delay_s"))
     loop_fit = any(r != PLANT for r in resp)
     fs_min = min(v["sample_rate_hz"] for v, _, _ in sets)
     delay_min = 0.5 / fs_min if (kind == "discrete" or loop_fit) else 0.0
@@ -469,6 +468,6 @@ def fitted_responses(result: FitResult, dataset: FRFDataset) -> dict[str, np.nda
                           f"{MODEL!r} fits")
     kind = str(result.info.get("kind", "discrete"))
     resp = _check_responses([dataset], list(result.responses))
-    values, _, _ = _parameter_set(dataset, dict(result.info.get("parameters") or {}))
+    values, _, _ = parameter_set(dataset, dict(result.info.get("parameters") or {}))
     sweep = _prepare(dataset, resp, values, None)
     return sweep.model({k: e.value for k, e in result.estimates.items()}, kind)

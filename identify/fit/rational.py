@@ -23,7 +23,8 @@ be finite and > 0, else :class:`ConfigError`); otherwise ``1 / |response|`` (rel
 about equal weight in dB and degrees; ``|response|`` floored at ``1e-12`` of its largest).
 
 This module holds the result, input validation, the public fits (delay handling included) and
-order selection; the vector-fitting core in the scaled variable is in :mod:`.rational_vf`.
+order selection; the vector-fitting core in the scaled variable is in the private module
+:mod:`sinelab.identify.fit._vector_fit`.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from typing import Any
 import numpy as np
 from sinelab.data.errors import ConfigError
 
-from sinelab.identify.fit.vector_fit import _Core, _initial_poles, _vector_fit
+from sinelab.identify.fit._vector_fit import Core, initial_poles, vector_fit
 
 DOMAINS = ("s", "z")
 #: in ``s`` the numerator may exceed the denominator degree by this much (a lead, a PID)
@@ -234,20 +235,20 @@ def _zpk_response(f, zeros, poles, gain, delay_s, domain, fs):
     return h
 
 
-def _fit_at_delay(f, h, w, n, m, domain, fs, stable, iterations, tol, tau) -> _Core:
+def _fit_at_delay(f, h, w, n, m, domain, fs, stable, iterations, tol, tau) -> Core:
     """Vector fit of ``h exp(j w tau)`` in the scaled variable; poles/zeros unscaled."""
     om = 2 * np.pi * f
     hd = h * np.exp(1j * om * tau)
     if domain == "s":
         w0 = math.sqrt(om.min() * om.max())
         x = 1j * om / w0
-        start = _initial_poles(n, om.min() / w0, om.max() / w0, "s", 1.0)
+        start = initial_poles(n, om.min() / w0, om.max() / w0, "s", 1.0)
     else:
         w0 = 1.0
         x = np.exp(1j * om / fs)
         wmax = min(om.max(), 0.95 * math.pi * fs)
-        start = _initial_poles(n, min(om.min(), wmax / 10), wmax, "z", 1.0 / fs)
-    core = _vector_fit(x, hd, w, n, m, domain, stable, iterations, tol, start)
+        start = initial_poles(n, min(om.min(), wmax / 10), wmax, "z", 1.0 / fs)
+    core = vector_fit(x, hd, w, n, m, domain, stable, iterations, tol, start)
     if domain == "s":
         core = core._replace(poles=core.poles * w0, zeros=core.zeros * w0,
                              gain=core.gain * w0 ** (n - m))
@@ -330,7 +331,7 @@ def fit_rational(frequency_hz, response, *, num_order: int, den_order: int,
 def _search_delay(args, tau0, f_max):
     from scipy.optimize import minimize_scalar
 
-    cache: dict[float, _Core] = {}
+    cache: dict[float, Core] = {}
 
     def run(tau):
         tau = max(float(tau), 0.0)
@@ -511,3 +512,44 @@ def suggest_order(frequency_hz, response, *, uncertainty=None, max_order: int = 
                 "in relative RMS")
     return OrderSuggestion(tuple(dens), tuple(nums), tuple(fits), col("residual_rms_db"),
                            col("residual_rms_deg"), rel, chi, rdeg, suggested, rule)
+
+
+def write_rational_file(fit: "RationalFit", path, *, source: str, response: str, sweeps,
+                        sample_rate_hz: float) -> None:
+    """Write a rational fit as TOML (``tomli_w``, in one piece): a ``sim:lti``
+    ``[instrument]`` table (domain s, stable), which ``sweep run`` simulates, or else the
+    discrete coefficients in ``[fit]``; the poles, zeros and residuals as comments.
+
+    Parameters
+    ----------
+    fit : RationalFit
+    path : path-like
+        The ``.toml`` file written.
+    source : str
+        The measured file the fit came from; ``response``: the fitted response's name;
+        ``sweeps``: the sweeps fitted (comments and description).
+    sample_rate_hz : float
+        The instrument's sample rate where the fit has none, Hz.
+    """
+    import tomli_w
+
+    from sinelab.data.atomic import write_atomically
+
+    comments = [f"# rational fit of {response} from {source} (sweeps: {', '.join(sweeps)})",
+                f"# orders {fit.num_order}/{fit.den_order}, domain {fit.domain}; residuals "
+                f"{fit.residual_rms_db:.3g} dB / {fit.residual_rms_deg:.3g} deg rms",
+                "# poles:  " + ", ".join(f"{p:.6g}" for p in fit.poles),
+                "# zeros:  " + ", ".join(f"{z:.6g}" for z in fit.zeros)]
+    doc: dict[str, Any] = {
+        "name": f"{response}-rational",
+        "description": f"rational fit of {response}, orders {fit.num_order}/{fit.den_order}"}
+    if fit.domain == "s" and fit.is_stable():
+        doc["instrument"] = fit.as_instrument_table(fit.sample_rate_hz or sample_rate_hz)
+    else:
+        doc["fit"] = {"domain": fit.domain,
+                      "sample_rate_hz": float(fit.sample_rate_hz or 0.0),
+                      "numerator": [float(x) for x in fit.numerator],
+                      "denominator": [float(x) for x in fit.denominator],
+                      "delay_s": float(fit.delay_s)}
+    write_atomically(path, "\n".join(comments) + "\n" + tomli_w.dumps(doc),
+                     parameter="path")

@@ -1,11 +1,11 @@
 """The nonlinearity of a harmonic-balance system in the frequency domain (the AFT).
 
-Split from :mod:`sinelab.identify.hb.predict` (whose docstring has the equations,
-the phasor convention and the packing ``y = [X_0, Re X_1, Im X_1, ...]``). This module
-holds how a nonlinearity spec is resolved (:func:`_resolve_nonlinearity`: ``phi`` with its
-slope, or the relay itself) and :class:`_AFTMixin`, the part of
-:class:`~sinelab.identify.hb.system.HBSystem` that maps packed harmonics ``y`` to the
-nonlinearity output's harmonics ``W(y)`` and their Jacobian ``dW/dy``.
+The equations, the phasor convention and the packing ``y = [X_0, Re X_1, Im X_1, ...]``
+are derived in :mod:`sinelab.identify.hb.predict`. This module holds :class:`AFT`, which
+an :class:`~sinelab.identify.hb.system.HBSystem` holds: a nonlinearity spec resolved
+(``phi`` with its slope, or the relay itself) on the phase grid of ``samples`` points,
+mapping packed harmonics ``y`` to the nonlinearity output's harmonics ``W(y)``, their
+Jacobian ``dW/dy`` and the describing function ``N(a)``.
 
 Jacobian: ``dW/dy = A diag(phi'(x)) B`` (``B`` synthesis, ``A`` analysis on the phase
 grid), exact for the grid's residual: the dead zone's and the saturation's ``phi'`` are
@@ -55,7 +55,7 @@ def _saturation_slope(nl):
 
 
 def _resolve_nonlinearity(spec):
-    """A nonlinearity spec -> a _Memoryless or the Relay itself."""
+    """A nonlinearity spec -> a _Memoryless or the Relay itself (see :class:`AFT`)."""
     from sinelab.instruments.models import DeadZone, Nonlinearity, Relay, Saturation
 
     if isinstance(spec, Relay):
@@ -81,15 +81,64 @@ def _resolve_nonlinearity(spec):
                       "phi(x), a pair (phi, dphi) of callables, or an object with phi(x)")
 
 
-class _AFTMixin:
-    """:class:`~sinelab.identify.hb.system.HBSystem`'s nonlinearity in the frequency domain.
+class AFT:
+    """A nonlinearity's harmonics by alternating frequency and time, and their Jacobian.
 
-    A mixin: it uses the system's ``harmonics``, ``samples``, ``n_unknowns``,
-    ``nonlinearity``, ``_nl`` and ``_is_relay`` (from :func:`_resolve_nonlinearity`), the
-    Jacobian index tables ``_jk`` and ``_scale``, and ``pack`` / ``unpack``.
+    Parameters
+    ----------
+    nonlinearity : Nonlinearity, callable, (phi, dphi) or object with ``phi``
+        The spec (see :class:`~sinelab.identify.hb.system.HBSystem`): a project
+        nonlinearity (a relay is handled exactly, from its switching phases), ``phi(x)``
+        (differentiated by central differences), a pair ``(phi, dphi)`` or an object with
+        ``phi`` and optionally ``derivative``.
+    harmonics : int
+        ``H``: the orders 0..H; packed vectors have ``2H + 1`` entries.
+    samples : int
+        ``N``, phase-grid samples per period (``>= 2H + 2``).
     """
 
-    def _x_time(self, y: np.ndarray) -> np.ndarray:
+    def __init__(self, nonlinearity, harmonics: int, samples: int):
+        self.nonlinearity = nonlinearity
+        self.harmonics = h = int(harmonics)
+        self.samples = n = int(samples)
+        self.n_unknowns = 2 * h + 1
+        self._nl = _resolve_nonlinearity(nonlinearity)
+        self.is_relay = not isinstance(self._nl, _Memoryless)
+        self._theta = 2.0 * np.pi * np.arange(n) / n
+        k = np.arange(1, h + 1)
+        # Jacobian index tables: packed row/column i <-> (order, kind), kind 0 sin, 1 cos
+        order = np.concatenate(([0], np.repeat(k, 2)))
+        kind = np.concatenate(([1], np.tile([0, 1], h)))
+        self._jk = (order[:, None], order[None, :], kind[:, None], kind[None, :])
+        self._scale = np.full(self.n_unknowns, 2.0)
+        self._scale[0] = 1.0                                     # W = scale * <w, b> / N
+
+    def __repr__(self) -> str:
+        return (f"AFT(nonlinearity={self.nonlinearity!r}, harmonics={self.harmonics}, "
+                f"samples={self.samples})")
+
+    def df_function(self):
+        """The describing function ``N(a)`` (vectorised): the relay's or the
+        nonlinearity's own closed form, else (a user function) by the AFT of
+        ``phi(a sin theta)`` on the phase grid."""
+        if self.is_relay:
+            return self._nl.describing_function
+        if self._nl.df is not None:
+            return self._nl.df
+        sin = np.sin(self._theta)
+        cos = np.cos(self._theta)
+        phi = self._nl.phi
+        n = self.samples
+
+        def df(a):
+            a = np.asarray(a, dtype=float)
+            w = np.asarray(phi(a.reshape(-1, 1) * sin[None, :]), dtype=float)
+            w1 = (2.0 / n) * (w @ sin + 1j * (w @ cos))
+            return (w1 / a.reshape(-1)).reshape(a.shape)
+
+        return df
+
+    def x_time(self, y: np.ndarray) -> np.ndarray:
         """``x`` on the phase grid (N,) from packed ``y`` (an inverse real FFT)."""
         n = self.samples
         c = np.zeros(n // 2 + 1, dtype=complex)
@@ -97,11 +146,11 @@ class _AFTMixin:
         c[1:self.harmonics + 1] = -0.5j * n * (y[1::2] + 1j * y[2::2])
         return np.fft.irfft(c, n)
 
-    def _w(self, y: np.ndarray) -> np.ndarray:
-        """Packed harmonics of phi(x(theta)) (2H+1,)."""
-        if self._is_relay:
+    def w(self, y: np.ndarray) -> np.ndarray:
+        """Packed harmonics of phi(x(theta)) (2H+1,) for packed ``y`` (2H+1,)."""
+        if self.is_relay:
             return self._relay(y)[0]
-        x = self._x_time(y)
+        x = self.x_time(y)
         w = np.asarray(self._nl.phi(x), dtype=float)
         if w.shape != x.shape:
             raise ConfigError(f"nonlinearity {self.nonlinearity!r}: phi(x) returned shape "
@@ -114,16 +163,11 @@ class _AFTMixin:
         out[2::2] = wk.imag
         return out
 
-    def w_harmonics(self, x: np.ndarray) -> np.ndarray:
-        """Harmonics (H+1,) of ``phi(x(theta))`` for the input's harmonics ``x`` (H+1,), by
-        the AFT (the relay: exactly, from its switching phases)."""
-        return self.unpack(self._w(self.pack(x)))
-
-    def _dw(self, y: np.ndarray) -> np.ndarray:
+    def dw(self, y: np.ndarray) -> np.ndarray:
         """d W / d y, (2H+1, 2H+1)."""
-        if self._is_relay:
+        if self.is_relay:
             return self._relay(y)[1]
-        x = self._x_time(y)
+        x = self.x_time(y)
         d = self._nl.slope(x)
         # <d b_i, b_j> / N from the DFT of d: products of sines and cosines of orders k, m
         # are sums of orders k - m and k + m (indices mod N: exact on the grid)
@@ -154,7 +198,7 @@ class _AFTMixin:
         """A relay's packed harmonics and their Jacobian, exactly, from its switching phases."""
         relay = self._nl
         m, hyst = relay.amplitude, relay.hysteresis
-        x = self._x_time(y)
+        x = self.x_time(y)
         n = self.samples
         xn = np.roll(x, -1)
         rise = np.flatnonzero((x <= hyst) & (xn > hyst))        # x rises through +h: -> +M

@@ -1,6 +1,6 @@
 """Continuation of harmonic-balance solutions through folds, and their stability.
 
-A harmonic-balance system (:class:`sinelab.identify.hb.predict.HBSystem`) gives the
+A harmonic-balance system (:class:`sinelab.identify.hb.system.HBSystem`) gives the
 residual ``R(y; f, a)`` of the periodic steady state (``y``: the real-packed harmonics of
 the nonlinearity's input) at excitation frequency ``f`` and amplitude ``a``.
 :func:`continue_branch` follows the solution curve ``R(y, p) = 0`` in ``(y, p)`` with
@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from sinelab.data.errors import ConfigError
 
-from sinelab.identify.hb.floquet import METHODS, _cut_loop_for, _floquet_for, _nonlinearity_of, slope_of
+from sinelab.identify.hb.floquet import (METHODS, slope_of, solution_exponents, system_cut_loop,
+                                         system_nonlinearity)
 
 PARAMETERS = ("frequency", "amplitude")
 #: steps (scaled arclength) at or below which a large turn of the tangent is taken as a
@@ -305,11 +306,11 @@ def continue_branch(system, *, parameter: str = "frequency", start_value: float,
     max_turn_deg : float
         A step whose tangent turns by more than this is retried with half the step.
     stability : bool, str or callable
-        The Floquet exponents at every point (:func:`~.floquet.floquet_stability`): True or
+        The Floquet exponents at every point (:func:`~sinelab.identify.hb.floquet.floquet_stability`): True or
         ``"monodromy"``, from the monodromy matrix; ``"hill"``, by Hill's method; False,
         none; or a callable ``(system, solution) -> FloquetResult``.
     hill_harmonics : int, optional
-        Hill's truncation K (default: see :func:`~.floquet.floquet_stability`).
+        Hill's truncation K (default: see :func:`~sinelab.identify.hb.floquet.floquet_stability`).
     refine_folds : bool
         Locate each fold by a golden-section search along the arclength (else: the
         extremal branch point).
@@ -337,7 +338,7 @@ def continue_branch(system, *, parameter: str = "frequency", start_value: float,
                               f"HBSystem (a loop), not {type(system).__name__}; pass "
                               "stability=False or a callable (system, solution) -> "
                               "FloquetResult")
-        slope_of(_nonlinearity_of(system), np.zeros(1))      # refuses a relay up front
+        slope_of(system_nonlinearity(system), np.zeros(1))      # refuses a relay up front
     prob = _Problem(system, parameter, fixed_value)
     direction = float(np.sign(stop_value - start_value))
     sp = abs(stop_value - start_value)
@@ -416,9 +417,10 @@ def continue_branch(system, *, parameter: str = "frequency", start_value: float,
     stable, max_re = None, np.full(len(ys), np.nan)
     if stability is not False and stability is not None:
         if isinstance(method, str):
-            ss = _cut_loop_for(system, max(ps) if parameter == "frequency" else fixed_value,
-                               hill_harmonics)
-            results = [_floquet_for(system, s, ss, method, hill_harmonics) for s in solutions]
+            ss = system_cut_loop(system, max(ps) if parameter == "frequency" else fixed_value,
+                                 hill_harmonics)
+            results = [solution_exponents(system, s, ss, method, hill_harmonics)
+                       for s in solutions]
         else:
             results = [stability(system, s) for s in solutions]
         max_re = np.array([r.max_real for r in results], dtype=float)

@@ -52,6 +52,8 @@ from dataclasses import dataclass
 import numpy as np
 from sinelab.data.errors import ConfigError
 
+from sinelab.identify.df.describing import check_linear_model
+
 METHODS = ("monodromy", "hill")
 #: samples per period of the slope q(t) (a dead zone's or saturation's jumps are placed
 #: between them by interpolation)
@@ -152,8 +154,7 @@ def cut_loop(loop, program, *, model: str = "discrete",
     approximant accurate to 1e-6 up to ``max_frequency_hz`` (default: Nyquist)."""
     from sinelab.instruments.signal_np import tf2ss
 
-    if model not in ("discrete", "continuous"):
-        raise ConfigError(f"model = {model!r}: must be 'discrete' or 'continuous'")
+    check_linear_model(model)
     nle = loop.nonlinearity
     if nle is None:
         raise ConfigError(f"loop {loop.name!r} has no nonlinearity to cut open")
@@ -455,7 +456,11 @@ def _default_harmonics(system, frequency_hz, harmonics, sample_rate_hz, discrete
     return kk
 
 
-def _cut_loop_for(system, max_frequency_hz, harmonics):
+def system_cut_loop(system, max_frequency_hz: float, harmonics: int | None = None) -> CutLoop:
+    """The :class:`CutLoop` of an HBSystem's loop (its ``model``, default discrete) for
+    Hill's truncation ``harmonics`` (default the system's H, at most up to Nyquist in the
+    discrete model) at frequencies up to ``max_frequency_hz``: what every stability
+    verdict of its solutions up to that frequency can share."""
     model = getattr(system, "model", "discrete")
     kk = _default_harmonics(system, max_frequency_hz, harmonics,
                             system.program.sample_rate_hz, model == "discrete")
@@ -463,13 +468,19 @@ def _cut_loop_for(system, max_frequency_hz, harmonics):
                     max_frequency_hz=(kk + 1) * max_frequency_hz)
 
 
-def _nonlinearity_of(system):
+def system_nonlinearity(system):
+    """The nonlinearity an HBSystem balances: its own spec, else its loop's."""
     nl = getattr(system, "nonlinearity", None)
     return nl if nl is not None else system.loop.nonlinearity.nonlinearity
 
 
-def _floquet_for(system, sol, cut, method, harmonics):
-    nl = _nonlinearity_of(system)
+def solution_exponents(system, sol, cut: CutLoop, method: str,
+                       harmonics: int | None = None) -> FloquetResult:
+    """The Floquet exponents of an HBSystem's solution ``sol`` on ``cut`` (from
+    :func:`system_cut_loop`) by ``method`` (one of :data:`METHODS`; Hill's truncation
+    ``harmonics`` as there). :func:`floquet_stability` checks the method and cuts the loop
+    first."""
+    nl = system_nonlinearity(system)
     if method == "monodromy":
         return monodromy_exponents(cut, lambda th: _waveform_at(sol, th), nl,
                                    sol.frequency_hz)
@@ -497,8 +508,8 @@ def floquet_stability(system, solution, *, method: str = "monodromy",
     most up to Nyquist)."""
     if method not in METHODS:
         raise ConfigError(f"method = {method!r}: must be 'monodromy' or 'hill'")
-    cut = _cut_loop_for(system, solution.frequency_hz, harmonics)
-    return _floquet_for(system, solution, cut, method, harmonics)
+    cut = system_cut_loop(system, solution.frequency_hz, harmonics)
+    return solution_exponents(system, solution, cut, method, harmonics)
 
 
 def hill_stability(system, solution, *, harmonics: int | None = None) -> FloquetResult:

@@ -48,13 +48,14 @@ integrator holds whatever DC of ``x`` that needs); that row of the residual is t
 Limits: a solution is a periodic steady state with finitely many harmonics; an ideal
 relay in a fast loop may chatter or slide (many switches per period), which no
 truncated HB represents: Newton then stalls and the solution says ``converged=False``.
-Stability of a solution (Hill's method, Floquet) and continuation through folds are
-:mod:`sinelab.identify.hb.continuation`'s, on :class:`HBSystem`'s residual and Jacobians.
+Stability of a solution (Hill's method, Floquet) is :mod:`sinelab.identify.hb.floquet`'s
+and continuation through folds :mod:`sinelab.identify.hb.continuation`'s, on the system's
+residual and Jacobians.
 
-Layout: the equations and Newton's method, :class:`HBSystem` and :class:`HBSolution`, are
-:mod:`sinelab.identify.hb.system`'s (re-exported here); the nonlinearity in the frequency
-domain :mod:`sinelab.identify.hb.aft`'s; this module predicts sweep plans
-(:func:`predict_plan_hb`, :class:`HBPredictor`).
+Layout: the equations and Newton's method, :class:`~sinelab.identify.hb.system.HBSystem`
+and :class:`~sinelab.identify.hb.system.HBSolution`, are :mod:`sinelab.identify.hb.system`'s;
+the nonlinearity in the frequency domain :mod:`sinelab.identify.hb.aft`'s; this module
+predicts sweep plans (:func:`predict_plan_hb`, :class:`HBPredictor`).
 """
 
 from __future__ import annotations
@@ -62,18 +63,9 @@ from __future__ import annotations
 import numpy as np
 from sinelab.data.frf import FRFPoint
 
-from sinelab.identify.df.describing import solve
-from sinelab.identify.hb.system import (  # noqa: F401  (HBSystem, HBSolution, the constants re-exported)
-    DC_STEP,
-    FREQUENCY_STEP,
-    MAX_HARMONICS,
-    HBSolution,
-    HBSystem,
-    _check_harmonics,
-    _check_model,
-    default_samples,
-)
+from sinelab.identify.df.describing import LinearisedLoop, check_linear_model, solve
 from sinelab.identify.df.predict import PREDICTION_EXTRA
+from sinelab.identify.hb.system import HBSolution, HBSystem, check_harmonics
 
 #: per-point diagnostics of an HB prediction: the DF layout, the HB residual and iterations
 HB_PREDICTION_EXTRA = PREDICTION_EXTRA + (("hb_residual", "f8", ""),
@@ -85,7 +77,8 @@ HB_PREDICTION_EXTRA = PREDICTION_EXTRA + (("hb_residual", "f8", ""),
 
 def predict_plan_hb(instrument, plan, responses, *, harmonics: int, model="discrete",
                     samples: int | None = None):
-    """HB predictions of one sweep plan, as :func:`~.predict.predict_plan` gives the DF's.
+    """HB predictions of one sweep plan, as :func:`~sinelab.identify.df.predict.predict_plan`
+    gives the DF's.
 
     Returns ``(points, solutions)``: FRFPoints in the plan's order, every channel's phasors
     of the orders ``1 .. plan.integration.harmonics + 1`` from the HB (NaN above ``H`` and
@@ -103,14 +96,12 @@ def predict_plan_hb(instrument, plan, responses, *, harmonics: int, model="discr
     program = system.program
     f = plan.frequency_hz
     amps = plan.amplitude
-    from sinelab.identify.df.describing import LinearisedLoop
-
     prepared = system.prepare(f)
     lin = LinearisedLoop(frequency_hz=f, signals=prepared[0].signals,
                          s0=np.array([e.s0[1] for e in prepared]),
                          sw=np.array([e.sw[1] for e in prepared]), nl_input=system.nl_input,
                          nl_output=system.nl_output, model=model)
-    df_count = solve(lin, system._df_function(), amps, per_row=True).count[:, 0]
+    df_count = solve(lin, system.df_function(), amps, per_row=True).count[:, 0]
     record = dict(program.record)
     fs = program.sample_rate_hz
     orders = plan.integration.harmonics + 1
@@ -165,13 +156,13 @@ def _frf_point(k, sol: HBSolution, count, responses, record, fs, orders) -> FRFP
 
 class HBPredictor:
     """The HB prediction of one sweep plan, as campaigns store it beside each sweep (the
-    interface of :class:`~.predict.PlanPredictor`)."""
+    interface of :class:`~sinelab.identify.df.predict.PlanPredictor`)."""
 
     extra = HB_PREDICTION_EXTRA
 
     def __init__(self, harmonics: int, model: str = "discrete"):
-        self.harmonics = _check_harmonics(harmonics)
-        self.model = _check_model(model)
+        self.harmonics = check_harmonics(harmonics)
+        self.model = check_linear_model(model)
         self.attrs = {"kind": "prediction", "model": self.model,
                       "method": "harmonic balance", "harmonics": self.harmonics}
 

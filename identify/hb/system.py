@@ -1,12 +1,12 @@
 """The harmonic-balance equations of a Lur'e loop: :class:`HBSystem` and :class:`HBSolution`.
 
-Split from :mod:`sinelab.identify.hb.predict`, whose docstring derives the equations
-``R_k = X_k - T0(k f) I_k - G(k f) W_k(X) = 0``, the phasor convention, the packing of the
-unknowns, the discrete model above Nyquist and the DC balance of a loop with an
-integrator. Here: the system (packing, the loop's linear part at the orders ``0..H``, the
-residual, its Jacobians, the describing-function starts, Newton's method) and its
-solution. The nonlinearity's harmonics and their Jacobian (the AFT, the relay's exact
-switching) are :mod:`sinelab.identify.hb.aft`'s; predictions of sweep plans are
+:mod:`sinelab.identify.hb.predict`'s docstring derives the equations ``R_k = X_k - T0(k f)
+I_k - G(k f) W_k(X) = 0``, the phasor convention, the packing of the unknowns, the
+discrete model above Nyquist and the DC balance of a loop with an integrator. Here: the
+system (packing, the loop's linear part at the orders ``0..H``, the residual, its
+Jacobians, the describing-function starts, Newton's method) and its solution. The
+nonlinearity's harmonics and their Jacobian (the AFT, the relay's exact switching) are
+the system's :class:`~sinelab.identify.hb.aft.AFT`; predictions of sweep plans are
 :func:`sinelab.identify.hb.predict.predict_plan_hb`'s.
 """
 
@@ -20,8 +20,11 @@ from typing import Any
 import numpy as np
 from sinelab.data.errors import ConfigError
 
-from sinelab.identify.df.describing import linearise, solve
-from sinelab.identify.hb.aft import _AFTMixin, _Memoryless, _resolve_nonlinearity
+from sinelab.instruments.base import require_loop
+
+from sinelab.identify.df.describing import (LinearisedLoop, check_linear_model, linearise,
+                                            solve, zero_nonlinearity_loop)
+from sinelab.identify.hb.aft import AFT
 
 #: most harmonics accepted
 MAX_HARMONICS = 1000
@@ -88,7 +91,9 @@ class HBSolution:
         return float(np.sqrt(np.sum(np.abs(s[2:top + 1]) ** 2)) / np.abs(s[1]))
 
 
-def _check_harmonics(harmonics) -> int:
+def check_harmonics(harmonics) -> int:
+    """``harmonics`` as an int if it is an integer from 1 to :data:`MAX_HARMONICS`, else a
+    ConfigError naming the parameter."""
     if (isinstance(harmonics, bool) or not isinstance(harmonics, (int, np.integer))
             or not 1 <= harmonics <= MAX_HARMONICS):
         raise ConfigError(f"harmonics = {harmonics!r}: must be an integer from 1 to "
@@ -96,13 +101,7 @@ def _check_harmonics(harmonics) -> int:
     return int(harmonics)
 
 
-def _check_model(model) -> str:
-    if model not in ("discrete", "continuous"):
-        raise ConfigError(f"model = {model!r}: must be 'discrete' or 'continuous'")
-    return model
-
-
-class HBSystem(_AFTMixin):
+class HBSystem:
     """Harmonic-balance equations of a Lur'e loop under one sinusoidal excitation.
 
     Parameters
@@ -122,12 +121,18 @@ class HBSystem(_AFTMixin):
     samples : int, optional
         Phase-grid samples per period of the AFT (``>= 2H + 2``); default
         :func:`default_samples`.
+
+    Attributes
+    ----------
+    aft : AFT
+        The nonlinearity in the frequency domain (:class:`~sinelab.identify.hb.aft.AFT`):
+        its harmonics ``W(y)``, their Jacobian and its describing function.
     """
 
     def __init__(self, loop, program, *, excitation: str, harmonics: int,
                  model: str = "discrete", nonlinearity=None, samples: int | None = None):
-        self.harmonics = h = _check_harmonics(harmonics)
-        self.model = _check_model(model)
+        self.harmonics = h = check_harmonics(harmonics)
+        self.model = check_linear_model(model)
         if samples is None:
             samples = default_samples(h)
         if (isinstance(samples, bool) or not isinstance(samples, (int, np.integer))
@@ -139,16 +144,10 @@ class HBSystem(_AFTMixin):
             if nonlinearity is not None:
                 raise ConfigError(f"loop {loop.name!r} has no nonlinearity element to put "
                                   f"nonlinearity = {nonlinearity!r} in")
-            from dataclasses import replace
-
-            from sinelab.instruments.loop import NonlinearElement
-            from sinelab.instruments.models import DeadZone
-
             if excitation not in loop.inputs:
                 raise ConfigError(f"excitation {excitation!r} is not an input of the loop; "
                                   "inputs: " + ", ".join(loop.inputs))
-            loop_nl = replace(loop, nonlinearity=NonlinearElement(excitation, "__w__",
-                                                                  DeadZone(0.0, 0.0)))
+            loop_nl = zero_nonlinearity_loop(loop, excitation)
             spec = loop_nl.nonlinearity.nonlinearity
         else:
             loop_nl = loop
@@ -156,31 +155,21 @@ class HBSystem(_AFTMixin):
         self.loop, self.program, self.excitation = loop, program, excitation
         self._loop_nl = loop_nl
         self.nonlinearity = spec
-        self._nl = _resolve_nonlinearity(spec)
-        self._is_relay = not isinstance(self._nl, _Memoryless)
+        self.aft = AFT(spec, h, n)
         # validates the excitation and the model; gives the signal names
         lin = linearise(loop_nl, program, [1.0], excitation=excitation, model=model)
         self.signals = tuple(s for s in lin.signals if s != "__w__")
         self.nl_input, self.nl_output = lin.nl_input, lin.nl_output
         self.n_unknowns = 2 * h + 1
-        self._theta = 2.0 * np.pi * np.arange(n) / n
-        k = np.arange(1, h + 1)
-        # Jacobian index tables: packed row/column i <-> (order, kind), kind 0 sin, 1 cos
-        order = np.concatenate(([0], np.repeat(k, 2)))
-        kind = np.concatenate(([1], np.tile([0, 1], h)))
-        self._jk = (order[:, None], order[None, :], kind[:, None], kind[None, :])
-        self._scale = np.full(self.n_unknowns, 2.0)
-        self._scale[0] = 1.0                                     # W = scale * <w, b> / N
         self._cache: OrderedDict[float, Any] = OrderedDict()
         self._prepared: dict[float, Any] = {}
 
     @classmethod
     def from_instrument(cls, instrument, *, excitation, harmonics, model="discrete",
                         nonlinearity=None, samples=None):
-        """The HB system of a simulated instrument (via :func:`~.predict.loop_of`)."""
-        from sinelab.identify.df.predict import loop_of
-
-        loop, program = loop_of(instrument)
+        """The HB system of a simulated instrument (its loop and program:
+        :func:`sinelab.instruments.base.require_loop`)."""
+        loop, program = require_loop(instrument)
         return cls(loop, program, excitation=excitation, harmonics=harmonics, model=model,
                    nonlinearity=nonlinearity, samples=samples)
 
@@ -296,7 +285,7 @@ class HBSystem(_AFTMixin):
         ``-|G(f)| W_0``: the integrator's balance ``W_0 = 0``, scaled to the same unit."""
         y = np.asarray(y, dtype=float)
         lin = self._linearised(frequency_hz)
-        w = self._w(y)
+        w = self.aft.w(y)
         r = y - self._forcing(lin.t0, amplitude) - self._gmul(lin.g, w)
         if lin.dc_ratio is not None:
             r[0] = -abs(lin.g[1]) * w[0]
@@ -306,7 +295,7 @@ class HBSystem(_AFTMixin):
         """``d R / d y``, (2H+1, 2H+1)."""
         y = np.asarray(y, dtype=float)
         lin = self._linearised(frequency_hz)
-        dw = self._dw(y)
+        dw = self.aft.dw(y)
         jac = np.eye(self.n_unknowns) - self._gmul(lin.g, dw)
         if lin.dc_ratio is not None:
             jac[0] = -abs(lin.g[1]) * dw[0]
@@ -326,36 +315,25 @@ class HBSystem(_AFTMixin):
         return (self.residual(y, f + h, amplitude) - self.residual(y, f - h, amplitude)) / (2 * h)
 
     # -- solving -------------------------------------------------------------------------
-    def _df_function(self):
-        if self._is_relay:
-            return self._nl.describing_function
-        if self._nl.df is not None:
-            return self._nl.df
-        # a user function: N(a) by the AFT of phi(a sin theta)
-        sin = np.sin(self._theta)
-        cos = np.cos(self._theta)
-        phi = self._nl.phi
-        n = self.samples
+    def df_function(self):
+        """The nonlinearity's describing function ``N(a)`` (:meth:`AFT.df_function
+        <sinelab.identify.hb.aft.AFT.df_function>`)."""
+        return self.aft.df_function()
 
-        def df(a):
-            a = np.asarray(a, dtype=float)
-            w = np.asarray(phi(a.reshape(-1, 1) * sin[None, :]), dtype=float)
-            w1 = (2.0 / n) * (w @ sin + 1j * (w @ cos))
-            return (w1 / a.reshape(-1)).reshape(a.shape)
-
-        return df
+    def w_harmonics(self, x: np.ndarray) -> np.ndarray:
+        """Harmonics (H+1,) of ``phi(x(theta))`` for the input's harmonics ``x`` (H+1,), by
+        the AFT (the relay: exactly, from its switching phases)."""
+        return self.unpack(self.aft.w(self.pack(x)))
 
     def df_solutions(self, frequency_hz: float, amplitude: float) -> np.ndarray:
         """Every describing-function solution's packed start (K, 2H+1), ascending in the
         amplitude at the nonlinearity (the linear solution when there is none)."""
-        from sinelab.identify.df.describing import LinearisedLoop
-
         ll = self._linearised(frequency_hz)
         t0, g = ll.t0, ll.g
         lin = LinearisedLoop(frequency_hz=np.array([float(frequency_hz)]), signals=ll.signals,
                              s0=ll.s0[1:2], sw=ll.sw[1:2], nl_input=self.nl_input,
                              nl_output=self.nl_output, model=self.model)
-        sol = solve(lin, self._df_function(), [float(amplitude)])
+        sol = solve(lin, self.df_function(), [float(amplitude)])
         gains = sol.gain[0, 0][np.isfinite(sol.amplitude[0, 0])]
         if gains.size == 0:
             gains = np.zeros(1, dtype=complex)
@@ -417,7 +395,7 @@ class HBSystem(_AFTMixin):
             residual_norm = float(np.linalg.norm(self.residual(y, f, a)))
         if converged is None:
             converged = residual_norm <= tol * max(np.linalg.norm(y), abs(lin.t0[1]) * a)
-        wp = self._w(y)
+        wp = self.aft.w(y)
         w = np.empty(self.harmonics + 1, dtype=complex)
         w[0] = wp[0]
         w[1:] = wp[1::2] + 1j * wp[2::2]

@@ -2,10 +2,10 @@
 
 :func:`build_report` reads one or more sinelab HDF5 files (campaign files, sweeps with
 their predictions, dropout studies, simulations) and computes everything a report shows,
-as plain objects: the measured/predicted pairs and their :class:`~.compare.Comparison`,
-the margins of every open loop, the circle criterion from the two linear limits, the
-measured describing function against the closed form, dropout studies and time series,
-and tables. Drawing is elsewhere (:mod:`sinelab.identify.report.figures`, one function
+as plain objects: the measured/predicted pairs and their
+:class:`~sinelab.identify.compare.Comparison`, the margins of every open loop, the circle
+criterion from the two linear limits, the measured describing function against the
+closed form, dropout studies and time series, and tables. Drawing is elsewhere (:mod:`sinelab.identify.report.figures`, one function
 per figure taking these objects and an optional matplotlib axes) and so is writing
 (:mod:`sinelab.identify.report.html`: HTML with inline SVG, PDF, one file per figure).
 
@@ -35,14 +35,14 @@ from sinelab.data.store import PREDICTION_SUFFIX
 
 from sinelab.identify.compare import DF_THD_MAX, Comparison, compare
 from sinelab.identify.df.measured import MeasuredDF, measured_df
-from sinelab.identify.stability import CircleCriterion, Margins, circle_criterion, dataset_margins, \
-    g_from_linear_limits
+from sinelab.identify.fit.curves import FIT_SUFFIX
+from sinelab.identify.stability import (CircleCriterion, Margins, circle_criterion,
+                                        dataset_margins, g_from_linear_limits)
 
 #: further predictions paired with a measured sweep NAME, by suffix: a fitted model's curve
 #: (``sweep fit --curves``) and the harmonic-balance prediction (``sweep predict --method hb
 #: --suffix -hb``); their kinds name them in figures ("fitted|LABEL|R", "hb|LABEL|R") and tables
-OTHER_SUFFIXES = {"-fit": "fitted", "-hb": "hb"}
-FIT_SUFFIX = "-fit"
+OTHER_SUFFIXES = {FIT_SUFFIX: "fitted", "-hb": "hb"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,7 +134,7 @@ def _verdicts(comparison: Comparison, tolerance_db: float, tolerance_deg: float)
 class LinearLimits:
     """The two linear limits of a dead-zone loop, measured (and predicted) at the same
     frequencies, and the circle criterion they give (``G`` from
-    :func:`~.stability.g_from_linear_limits`)."""
+    :func:`~sinelab.identify.stability.g_from_linear_limits`)."""
 
     low: Curve
     high: Curve
@@ -272,11 +272,10 @@ def _nonlinearity(ds):
         return None
     try:
         from sinelab.instruments import open_instrument
-
-        from sinelab.identify.df.predict import loop_of
+        from sinelab.instruments.base import require_loop
 
         with open_instrument(dict(cfg["instrument"])) as inst:
-            loop, _ = loop_of(inst)
+            loop, _ = require_loop(inst)
     except (ConfigError, OSError, KeyError, TypeError):
         return None
     return None if loop.nonlinearity is None else loop.nonlinearity.nonlinearity
@@ -347,7 +346,7 @@ def _linear_limits(curves: Sequence[Curve]) -> LinearLimits | None:
 def _campaign_info(f, source: str) -> dict[str, Any] | None:
     if "campaign" not in f:
         return None
-    from sinelab.data.store import attr_value
+    from sinelab.data.attributes import attr_value
 
     info = {k: attr_value(v) for k, v in f["campaign"].attrs.items()}
     info["file"] = source

@@ -16,7 +16,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from sinelab.identify.report.plots import _agg, unwrapped_phase_deg
+from sinelab.identify.report._drawing import degree_locator, si_scale, use_agg
+from sinelab.identify.report.plots import time_series, unwrapped_phase_deg
 
 #: coverage factor of the uncertainty bands (about 95 % for one component)
 BAND_K = 2.0
@@ -40,7 +41,7 @@ def _new(rows: int, figsize, sharex=True):
     return list(axes[:, 0])
 
 
-#: line styles of the further predictions (report.OTHER_SUFFIXES)
+#: line styles of the further predictions (:data:`sinelab.identify.report.build.OTHER_SUFFIXES`)
 _OTHER_STYLE = {"fitted": "-.", "hb": ":"}
 
 
@@ -103,9 +104,7 @@ def bode_comparison(curves: Sequence, response: str, axes=None):
     ax_mag.set_ylabel(f"|{response}| [dB{ref}]")
     ax_ph.set_ylabel(f"arg {response} [deg]")
     ax_ph.set_xlabel("frequency [Hz]")
-    from sinelab.identify.report.plots import _degree_locator
-
-    ax_ph.yaxis.set_major_locator(_degree_locator())
+    ax_ph.yaxis.set_major_locator(degree_locator())
     for ax in (ax_mag, ax_ph):
         ax.grid(True, which="both", alpha=0.3)
     if users:
@@ -294,8 +293,6 @@ def df_validity(curves: Sequence, thd_max: float, ax=None):
 def time_series_overlay(ts, overlays: Sequence[tuple] = (), channels=None, axes=None):
     """:func:`sinelab.identify.report.plots.time_series` with extra dashed traces ``(label,
     channel, time_s, values)`` drawn over their channel's panel (the DF response)."""
-    from sinelab.identify.report.plots import _si_scale, time_series
-
     axes = time_series(ts, channels, axes)
     names = list(channels) if channels else list(ts.channels)
     span = float(ts.time_s[-1] - ts.time_s[0]) if len(ts) > 1 else 0.0
@@ -305,8 +302,8 @@ def time_series_overlay(ts, overlays: Sequence[tuple] = (), channels=None, axes=
         if channel not in names:
             continue
         ax = axes[names.index(channel)]
-        factor, _ = _si_scale(ts.units.get(channel, ""),
-                              float(np.max(np.abs(ts.channels[channel]))))
+        factor, _ = si_scale(ts.units.get(channel, ""),
+                             float(np.max(np.abs(ts.channels[channel]))))
         ax.plot(np.asarray(t) * t_scale, np.asarray(y) * factor, "--", color="C1", lw=1.1,
                 label=label, gid=f"predicted|{ts.name}|{channel}")
         ax.legend(fontsize="small", loc="upper right")
@@ -332,7 +329,7 @@ class ReportFigure:
 def build_figures(report) -> list[ReportFigure]:
     """Every figure ``report`` holds, in the report's order (the caller closes them:
     :func:`close_figures`)."""
-    _agg()
+    use_agg()
     out: list[ReportFigure] = []
 
     def add(id_, section, title, axes_drawn):

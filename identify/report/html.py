@@ -191,40 +191,42 @@ def write_report(report: Report, output, *, fmt: str | None = None,
                  figures_dir=None, figure_format: str = "svg") -> dict:
     """Write ``report`` as HTML or PDF to ``output`` (format from ``fmt``, else the
     suffix), and with ``figures_dir`` also each figure as ``ID.svg`` or ``ID.png``.
-    Returns ``{"figures": n, "files": [paths]}``."""
-    from sinelab.data.store import write_path_atomically
+    Returns ``{"figures": n, "files": [paths]}``. Every file is written in one piece
+    (:func:`sinelab.data.atomic.atomic_path`)."""
+    from sinelab.data.atomic import atomic_path, write_atomically
 
     out = Path(output)
     fmt = fmt or (out.suffix.lstrip(".").lower() or "html")
     if fmt not in FORMATS:
-        raise ConfigError(f"--format {fmt!r}: must be one of {', '.join(FORMATS)}")
+        raise ConfigError(f"fmt = {fmt!r}: must be one of {', '.join(FORMATS)}")
     if figure_format not in FIGURE_FORMATS:
-        raise ConfigError(f"--figure-format {figure_format!r}: must be one of "
+        raise ConfigError(f"figure_format = {figure_format!r}: must be one of "
                           f"{', '.join(FIGURE_FORMATS)}")
     if figures_dir is not None and not Path(figures_dir).is_dir():
         if Path(figures_dir).exists():
-            raise ConfigError(f"--figures {figures_dir}: not a folder")
+            raise ConfigError(f"figures_dir = {str(figures_dir)!r}: not a folder")
         if not Path(figures_dir).parent.is_dir():
-            raise ConfigError(f"--figures {figures_dir}: folder {Path(figures_dir).parent} "
-                              "does not exist")
+            raise ConfigError(f"figures_dir = {str(figures_dir)!r}: folder "
+                              f"{str(Path(figures_dir).parent)!r} does not exist")
     if not out.parent.is_dir():
-        raise ConfigError(f"--output {output}: folder {out.parent} does not exist")
+        raise ConfigError(f"output = {str(output)!r}: folder {str(out.parent)!r} does not "
+                          "exist")
     figures = build_figures(report)
     files = []
     try:
         if fmt == "html":
-            text = render_html(report, figures)
-            write_path_atomically(out, lambda p: Path(p).write_text(text, encoding="utf-8"))
+            write_atomically(out, render_html(report, figures), parameter="output")
         else:
-            write_path_atomically(out, lambda p: _write_pdf(report, figures, p))
+            with atomic_path(out, parameter="output") as tmp:
+                _write_pdf(report, figures, tmp)
         files.append(out)
         if figures_dir is not None:
             d = Path(figures_dir)
             d.mkdir(exist_ok=True)
             for f in figures:
                 path = d / f"{f.id}.{figure_format}"
-                write_path_atomically(path, lambda p, f=f: f.figure.savefig(
-                    p, format=figure_format, dpi=120), option="--figures")
+                with atomic_path(path, parameter="figures_dir") as tmp:
+                    f.figure.savefig(tmp, format=figure_format, dpi=120)
                 files.append(path)
     finally:
         close_figures(figures)

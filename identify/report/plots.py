@@ -1,8 +1,9 @@
 """Figures of measured and predicted responses, and of simulated time series.
 
 Each function takes computed objects (``FRFDataset``, ``TimeSeries``) and optional
-matplotlib axes, and returns what it drew, so users can build their own figures.
-matplotlib is imported here and in the report module only, lazily.
+matplotlib axes, and returns what it drew, so users can build their own figures;
+:func:`save_bode` and :func:`save_time_series` draw one into a file. matplotlib is
+imported lazily, only by the drawing modules of :mod:`sinelab.identify.report`.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 from typing import Callable, Sequence
 
 import numpy as np
+
+from sinelab.identify.report._drawing import degree_locator, si_scale, use_agg
 
 
 def bode(datasets: Sequence, responses: Sequence[str] | None = None, axes=None):
@@ -57,7 +60,7 @@ def bode(datasets: Sequence, responses: Sequence[str] | None = None, axes=None):
     ax_mag.set_ylabel(f"magnitude [dB{ref}]")
     ax_ph.set_ylabel("phase [deg]")
     ax_ph.set_xlabel("frequency [Hz]")
-    ax_ph.yaxis.set_major_locator(_degree_locator())
+    ax_ph.yaxis.set_major_locator(degree_locator())
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
     if curves:
@@ -71,12 +74,6 @@ def unwrapped_phase_deg(value) -> np.ndarray:
     return ph
 
 
-def _degree_locator():
-    from matplotlib.ticker import MultipleLocator
-
-    return MultipleLocator(90)
-
-
 #: image formats the savers accept
 FORMATS = ("png", "svg", "pdf")
 
@@ -85,27 +82,22 @@ def save_bode(datasets: Sequence, output, responses=None,
               write: Callable | None = None) -> int:
     """Draw :func:`bode` into a new figure and save it; returns the number of curves."""
     fmt = image_format(output)
-    _agg()
+    use_agg()
     axes, curves = bode(datasets, responses)
     _save(axes[0].figure, output, fmt, write)
     return curves
 
 
-def image_format(output, option: str = "--output") -> str:
-    """The image format of a file name (``"png"``, ``"svg"``, ``"pdf"``), or ConfigError."""
+def image_format(output, parameter: str = "output") -> str:
+    """The image format of a file name (``"png"``, ``"svg"``, ``"pdf"``), or a ConfigError
+    naming ``parameter`` (the caller's name for ``output``)."""
     from sinelab.data.errors import ConfigError
 
     fmt = str(output).rsplit(".", 1)[-1].lower() if "." in str(output) else ""
     if fmt not in FORMATS:
-        raise ConfigError(f"{option} {output}: the image format must be one of "
+        raise ConfigError(f"{parameter} = {str(output)!r}: the image format must be one of "
                           + ", ".join("." + f for f in FORMATS))
     return fmt
-
-
-def _agg() -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
 
 
 def _save(fig, output, fmt: str, write: Callable | None) -> None:
@@ -118,22 +110,6 @@ def _save(fig, output, fmt: str, write: Callable | None) -> None:
             write(output, lambda path: fig.savefig(path, format=fmt, dpi=120))
     finally:
         plt.close(fig)
-
-
-_PREFIXES = ((1e-12, "p"), (1e-9, "n"), (1e-6, "\N{MICRO SIGN}"), (1e-3, "m"), (1.0, ""),
-             (1e3, "k"), (1e6, "M"), (1e9, "G"))
-
-
-def _si_scale(unit: str, peak: float) -> tuple[float, str]:
-    """Factor and prefixed unit that put ``peak`` (in ``unit``) in [1, 1000)."""
-    simple = unit.isalpha() and unit not in ("dB",)
-    if not simple or not (peak > 0 and np.isfinite(peak)):
-        return 1.0, unit
-    scale, prefix = _PREFIXES[0]
-    for s, p in _PREFIXES:
-        if peak >= s * (1 - 1e-12):
-            scale, prefix = s, p
-    return 1.0 / scale, prefix + unit
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -188,7 +164,7 @@ def time_series(ts, channels: Sequence[str] | None = None, axes=None):
     colours = ("tab:red", "tab:orange", "tab:purple", "tab:brown")
     for ax, name in zip(axes, names):
         y = ts.channels[name]
-        factor, unit = _si_scale(ts.units.get(name, ""), float(np.max(np.abs(y))))
+        factor, unit = si_scale(ts.units.get(name, ""), float(np.max(np.abs(y))))
         ax.plot(t * t_scale, y * factor, lw=0.9)
         ax.set_ylabel(f"{name} [{unit}]" if unit else name)
         ax.grid(True, alpha=0.3)
@@ -213,7 +189,7 @@ def save_time_series(ts, output, channels: Sequence[str] | None = None,
                      write: Callable | None = None) -> int:
     """Draw :func:`time_series` into a new figure and save it; returns the number of panels."""
     fmt = image_format(output)
-    _agg()
+    use_agg()
     axes = time_series(ts, channels)
     _save(axes[0].figure, output, fmt, write)
     return len(axes)

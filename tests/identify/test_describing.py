@@ -15,7 +15,6 @@ from sinelab.data import shipped_path
 from sinelab.data.frf import ResponseSpec
 from sinelab.data.store import read_sweep
 from sinelab.identify.df.describing import follow_branch, linearise, predict_responses, solve
-from sinelab.identify.df.predict import run_predictions
 from sinelab.instruments import open_instrument
 from sinelab.instruments.loop import Block, Junction, Loop, LoopInstrument, NonlinearElement
 from sinelab.instruments.models import DeadZone, TransferFunction
@@ -24,6 +23,7 @@ from sinelab.sweep.config import config_from_table
 from sinelab.sweep.measure import run_config
 from sinelab.sweep.plan import Integration, Settling, make_plans
 from sinelab.sweep.scheduler import Engine
+from sinelab.sweep.workflows.predictions import run_predictions
 from sinks import ListSink
 
 R = (ResponseSpec("C", "o/e"), ResponseSpec("OL", "-o/u"), ResponseSpec("PS", "e/i"),

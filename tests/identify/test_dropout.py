@@ -31,8 +31,9 @@ from sinelab.data.dropout_store import (LIMIT_CODES, DropoutDataset, DropoutLeve
                                         dropout_summaries, read_dropout, write_dropout)
 from sinelab.data.errors import ConfigError, StoreError
 from sinelab.data.store import Store
-from sinelab.identify.df.dropout import (TrialEvent, load_dropout_config, parse_dropout_config,
-                                      predicted_dropout, run_dropout, search_dropout)
+from sinelab.identify.df.dropout import load_dropout_config, parse_dropout_config, run_dropout
+from sinelab.identify.df.dropout_prediction import predicted_dropout
+from sinelab.identify.df.dropout_search import TrialEvent, search_dropout
 from sinelab.instruments import open_instrument
 
 DRIVE = {"kind": "sim:cd-drive"}

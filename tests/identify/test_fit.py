@@ -19,8 +19,8 @@ import pytest
 
 from sinelab.data.errors import ConfigError
 from sinelab.data.frf import COVERAGE_95
-from sinelab.identify.fit.plant import (FREE_NAMES, fit_model, fitted_responses, load_datasets,
-                                  write_parameter_file)
+from sinelab.identify.fit.params import load_datasets, write_parameter_file
+from sinelab.identify.fit.plant import FREE_NAMES, fit_model, fitted_responses
 from sinelab.instruments import open_instrument
 from sinelab.instruments.cddrive import CDDriveModel, load_parameters
 from sinelab.sweep.config import config_from_table
@@ -47,7 +47,7 @@ def sweep_table(name, alpha, noise):
 @pytest.fixture(scope="module")
 def h5(tmp_path_factory):
     """One file: linear noise-free, linear noisy, nonlinear noisy, and a prediction."""
-    from sinelab.identify.df.predict import run_predictions
+    from sinelab.sweep.workflows.predictions import run_predictions
 
     path = tmp_path_factory.mktemp("fit") / "sweeps.h5"
     for name, alpha, noise in (("lin-clean", 0.0, 0.0), ("lin-noisy", 0.0, NOISE),

@@ -26,11 +26,12 @@ import pytest
 
 from sinelab.data.errors import ConfigError
 from sinelab.data.store import read_sweep, read_sweeps
-from sinelab.identify.fit.deadzone import MODEL, fit_nonlinearity, nonlinearity_harmonics
-from sinelab.identify.df.predict import run_predictions
+from sinelab.identify.fit.deadzone import MODEL, fit_nonlinearity
+from sinelab.identify.fit.deadzone_harmonic import nonlinearity_harmonics
 from sinelab.instruments.models import DeadZone
 from sinelab.sweep.config import config_from_table
 from sinelab.sweep.measure import run_config
+from sinelab.sweep.workflows.predictions import run_predictions
 
 TRUE = {"alpha": 6.0, "delta": 3e-8}
 NOMINAL = {"alpha": 10.0, "delta": 2e-8}
@@ -230,9 +231,10 @@ def test_bad_input_is_refused_in_one_line(drive, lti_sweep):
     _one_line_error("channel 'u' of sweep 'dz-1mN' is neither", ds, method="harmonic",
                     channels=("e", "u"))
     _one_line_error("only method = 'harmonic'", ds, channels=("e", "o"))
-    # a sweep whose frequencies are not its config's
+    # a sweep whose stored config holds no instrument (the points come from the sweep
+    # itself, the instrument and the responses from its config)
     cfg = json.loads(ds[0].metadata["config_json"])
-    cfg["frequencies"]["stop_hz"] = 1000.0
-    moved = dataclasses.replace(ds[0], metadata=dict(ds[0].metadata,
-                                                     config_json=json.dumps(cfg)))
-    _one_line_error("not those of its config's plan", [moved])
+    del cfg["instrument"]
+    no_instrument = dataclasses.replace(ds[0], metadata=dict(ds[0].metadata,
+                                                             config_json=json.dumps(cfg)))
+    _one_line_error("its config_json has no \\[instrument\\] table", [no_instrument])

@@ -10,13 +10,9 @@ from itertools import pairwise
 import numpy as np
 import pytest
 from sinelab.data.errors import ConfigError
-from sinelab.identify.hb.predict import (
-    HB_PREDICTION_EXTRA,
-    HBPredictor,
-    HBSystem,
-    predict_plan_hb,
-)
 from sinelab.identify.df.predict import predict_plan
+from sinelab.identify.hb.predict import HB_PREDICTION_EXTRA, HBPredictor, predict_plan_hb
+from sinelab.identify.hb.system import HBSystem
 from sinelab.instruments import open_instrument
 from sinelab.instruments.loop import Block, Junction, Loop, NonlinearElement, Program
 from sinelab.instruments.models import DeadZone, Relay, Saturation, TransferFunction

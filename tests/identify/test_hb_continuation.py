@@ -25,8 +25,8 @@ from sinelab.identify.hb.floquet import (
     hill_stability,
     monodromy_exponents,
 )
-from sinelab.identify.hb.predict import HBSolution, HBSystem
 from sinelab.identify.hb.continuation import continue_branch, solutions_at
+from sinelab.identify.hb.system import HBSolution, HBSystem
 from sinelab.instruments.loop import loop_from_config
 from sinelab.sweep.config import config_from_table
 from sinelab.sweep.measure import run_config

@@ -96,7 +96,7 @@ def test_report_shows_df_and_hb_side_by_side(measured, tmp_path):
 @pytest.mark.parametrize("args,needle", [
     (["--method", "hb"], "--harmonics"),
     (["--harmonics", "5"], "--method hb"),
-    (["--method", "hb", "--harmonics", "0"], "harmonics = 0"),
+    (["--method", "hb", "--harmonics", "0"], "--harmonics 0"),
 ])
 def test_bad_predict_options_are_one_line_exit_2(measured, tmp_path, args, needle):
     cfg, _ = measured

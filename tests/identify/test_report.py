@@ -330,8 +330,8 @@ def test_plot_functions_draw_into_given_axes(inputs):
 @pytest.mark.parametrize("args, words", [
     (["report", "nope.h5", "-o", "r.html"], ["nope.h5", "no such file"]),
     (["report", "{camp}", "-o", "missing/r.html"], ["--output", "does not exist"]),
-    (["report", "{camp}", "-o", "r.html", "--tolerance-db", "0"], ["tolerance_db", "> 0"]),
-    (["report", "{camp}", "-o", "r.html", "--thd-max", "-1"], ["thd_max"]),
+    (["report", "{camp}", "-o", "r.html", "--tolerance-db", "0"], ["--tolerance-db 0", "> 0"]),
+    (["report", "{camp}", "-o", "r.html", "--thd-max", "-1"], ["--thd-max -1"]),
     (["report", "{camp}", "-o", "r.txt"], ["--format", "html, pdf"]),
 ])
 def test_bad_input_one_line_exit_2_no_file(inputs, tmp_path, monkeypatch, args, words):

@@ -69,8 +69,8 @@ def test_table_one_of_the_paper_and_the_circle_criterion(tmp_path):
     crossover 1.40 and 1.39 kHz; PM 33.7, 32.5, 29.0, 11.1 deg for alpha 1, 2, 5, 20;
     min Re G = -0.0345 at 1345 Hz, so alpha < 29."""
     from sinelab.data import shipped_path
-    from sinelab.identify.df.predict import margins_table
     from sinelab.sweep.config import load_config
+    from sinelab.sweep.workflows.predictions import margins_table
 
     cfg = load_config(shipped_path("examples/cd-nominal-3mN.toml"))
     rows, circle = margins_table(cfg, [0, 1, 2, 5, 10, 20])

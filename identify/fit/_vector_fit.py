@@ -1,15 +1,17 @@
-"""Vector-fitting numerical core of :mod:`sinelab.identify.fit.rational`.
+"""Vector-fitting numerical core of :mod:`sinelab.identify.fit.rational` (a private module
+of that subpackage: only :mod:`sinelab.identify.fit` imports it).
 
 Relaxed vector fitting (Gustavsen & Semlyen 1999, Gustavsen 2006) in the working variable
 ``x`` (``s / w0`` or ``z``): the partial-fraction basis and its real state-space form, the
 numerator-degree constraint, one pole relocation (zeros of the weighting function
 ``sigma``), the residue fit with the poles fixed, stability reflection, Gustavsen's starting
-poles, zeros and gain from the Rosenbrock pencil, and the iteration loop
-(:func:`_vector_fit`, returning a :class:`_Core`).
+poles (:func:`initial_poles`), zeros and gain from the Rosenbrock pencil, and the iteration
+loop (:func:`vector_fit`, returning a :class:`Core`).
 
-Nothing here knows about Hz, delays, validation or the :class:`~.rational.RationalFit`
-result: :func:`~.rational.fit_rational` scales the frequency, removes the delay, calls
-:func:`_vector_fit` and unscales the poles and zeros.
+Nothing here knows about Hz, delays, validation or the
+:class:`~sinelab.identify.fit.rational.RationalFit` result:
+:func:`~sinelab.identify.fit.rational.fit_rational` scales the frequency, removes the
+delay, calls :func:`vector_fit` and unscales the poles and zeros.
 """
 
 from __future__ import annotations
@@ -142,7 +144,7 @@ def _pole_change(old, new, domain) -> float:
     return float(d.min(axis=1).max())
 
 
-def _initial_poles(n, wmin, wmax, domain, t):
+def initial_poles(n, wmin, wmax, domain, t):
     """Gustavsen's start: pairs -b/100 +- j b, b log-spaced over the band; one real pole."""
     k = n // 2
     beta = np.geomspace(wmin, wmax, k) if k > 1 else np.full(k, math.sqrt(wmin * wmax))
@@ -181,7 +183,7 @@ def _zeros_gain(pr, pc, c, e, m):
     return zeros, gain
 
 
-class _Core(NamedTuple):
+class Core(NamedTuple):
     poles: np.ndarray
     zeros: np.ndarray
     gain: float
@@ -190,7 +192,7 @@ class _Core(NamedTuple):
     converged: bool
 
 
-def _vector_fit(x, h, w, n, m, domain, stable, iterations, tol, start) -> _Core:
+def vector_fit(x, h, w, n, m, domain, stable, iterations, tol, start) -> Core:
     """Relocate poles up to ``iterations`` times; keep the iterate of least residual."""
     pr, pc = _split(start)
     c, e, cost = _residues(x, h, w, pr, pc, m)
@@ -208,4 +210,4 @@ def _vector_fit(x, h, w, n, m, domain, stable, iterations, tol, start) -> _Core:
             best = (cost, pr, pc, c, e)
     cost, pr, pc, c, e = best
     zeros, gain = _zeros_gain(pr, pc, c, e, m)
-    return _Core(np.concatenate((pr, pc, np.conj(pc))), zeros, gain, cost, it, converged)
+    return Core(np.concatenate((pr, pc, np.conj(pc))), zeros, gain, cost, it, converged)
