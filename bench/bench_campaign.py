@@ -40,7 +40,7 @@ import tempfile
 import time
 from pathlib import Path
 
-BLAS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+from sinelab.sweep.threads import one_thread_env
 
 CAMPAIGN = """
 name = "bench-{kind}"
@@ -65,7 +65,8 @@ def write_campaign(folder: Path, kind: str) -> Path:
 
 def child_campaign(camp: str, out: str, jobs: int) -> dict:
     t0 = time.perf_counter()
-    from sinelab.sweep.campaign.run import load_campaign, run_campaign
+    from sinelab.sweep.campaign.run import run_campaign
+    from sinelab.sweep.campaign.spec import load_campaign
 
     c = load_campaign(camp)
     t_load = time.perf_counter() - t0
@@ -77,7 +78,7 @@ def child_campaign(camp: str, out: str, jobs: int) -> dict:
 def child_direct(camp: str, folder: str, which: str = "") -> dict:
     """The variants numbered in ``which`` ("0,3,4"; all when empty), one after another
     with run_config."""
-    from sinelab.sweep.campaign.run import load_campaign
+    from sinelab.sweep.campaign.spec import load_campaign
     from sinelab.sweep.measure import run_config
 
     c = load_campaign(camp)
@@ -103,14 +104,10 @@ def balanced_halves(each_s: list[float]) -> list[list[int]]:
     return halves
 
 
-def _one_blas_thread_env() -> dict:
-    return dict(os.environ, **{k: os.environ.get(k, "1") for k in BLAS})
-
-
 def two_processes(camp: Path, folder: Path, each_s: list[float]) -> float:
     """Wall time of two independent processes started together, each measuring half the
     sweeps directly (halves balanced on the times of the one-process run)."""
-    env = _one_blas_thread_env()
+    env = one_thread_env()
     t0 = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, __file__, "--child", "direct", str(camp),
                                str(folder / f"half{k}"), ",".join(map(str, half))], env=env,
@@ -123,7 +120,7 @@ def two_processes(camp: Path, folder: Path, each_s: list[float]) -> float:
 
 
 def in_child(*args) -> tuple[dict, float]:
-    env = _one_blas_thread_env()
+    env = one_thread_env()
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, __file__, "--child", *map(str, args)], env=env,
                           capture_output=True, text=True, check=True)

@@ -12,12 +12,17 @@ Conventions, used everywhere in sinelab:
   ``|Z_est - Z| <= k u`` with probability ``1 - exp(-k^2)``: ``k = 1.73`` for 95 %.
 * A **response** is a signed ratio of two channels' fundamentals, ``"y/x"`` or ``"-o/u"``;
   its unit is ``"<num unit>/<den unit>"``.
+
+What the module holds: :class:`ResponseSpec` (a named channel ratio), :class:`FRFPoint`
+(one measured or predicted frequency point) with :func:`point_to_dict` and
+:func:`point_from_dict` (the point as plain data, what a campaign journal stores), and the
+sweep read back, :class:`FRFDataset` with its :class:`ChannelData` and :class:`ResponseData`.
 """
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
 import numpy as np
@@ -147,6 +152,47 @@ class FRFPoint:
     noise_floor: Mapping[str, float] = field(default_factory=dict)
     #: why the point is not settled ("" when it is): see sinelab.sweep.steady.Verdict
     reason: str = ""
+
+
+#: the fields of an FRFPoint that map a channel, response or flag name to a value
+POINT_MAPPINGS = ("phasor", "uncertainty", "dc", "noise_rms", "thd", "snr_db", "response",
+                  "response_uncertainty", "flags", "extra", "noise_floor")
+
+
+def point_to_dict(point: FRFPoint) -> dict[str, Any]:
+    """The point as plain data: a dict of its fields by name, each mapping field a plain
+    ``dict`` and every value as it is (Python or numpy numbers, numpy arrays, None).
+
+    Nothing is converted, so :func:`point_from_dict` gives the point back exactly, NaN
+    payloads and numpy types included; :mod:`sinelab.data.journal` writes the dict as JSON.
+    """
+    out: dict[str, Any] = {}
+    for f in fields(FRFPoint):
+        v = getattr(point, f.name)
+        out[f.name] = dict(v) if f.name in POINT_MAPPINGS else v
+    return out
+
+
+def point_from_dict(data: Mapping[str, Any]) -> FRFPoint:
+    """The FRFPoint of :func:`point_to_dict`'s dict. Fields added after the dict was
+    written (an older journal) take their defaults; a field this sinelab does not know (a
+    journal of a newer one) is refused with a ConfigError naming it."""
+    known = {f.name for f in fields(FRFPoint)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"point fields {unknown}: not fields of FRFPoint (written by a newer "
+                          "sinelab?)")
+    kwargs: dict[str, Any] = {}
+    for name, v in data.items():
+        if name in POINT_MAPPINGS:
+            v = dict(v)
+        elif name == "covariance" and v is not None:
+            v = np.asarray(v)
+        kwargs[name] = v
+    try:
+        return FRFPoint(**kwargs)
+    except TypeError as exc:   # a required field missing
+        raise ConfigError(f"point {dict(data).get('index', '?')}: {exc}") from None
 
 
 @dataclass(frozen=True, eq=False)

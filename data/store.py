@@ -23,6 +23,12 @@ Layout, format version 1 (every quantity carries a ``units`` attribute)::
         diagnostics/settle_s, integration_s (n,) float64  s
         diagnostics/settle_blocks   (n,)        int64
         diagnostics/flags/<flag>    (n,)        bool      instrument events, excess_scatter
+    /campaign/                      a campaign's file (sinelab.sweep.campaign): attrs name,
+                                    campaign_toml, campaign_path, description, predict,
+                                    software_version, updated_utc
+        index/<column>              one row per sweep: variant, sweep, status, params (JSON
+                                    of the variant's overrides), started_utc, finished_utc
+                                    (strings); points, planned (int64)
 
 Points are appended as they are measured: rows are written, then ``points_written`` is
 raised and the file flushed, at once for the first point and then whenever
@@ -33,13 +39,19 @@ hold the fill value: NaN, false or 0) and cut to ``points_written`` when the swe
 A reader trusts only the first ``points_written`` rows, so a sweep cut short by Ctrl-C or a
 crash keeps every completed point, and its ``status`` stays ``partial``. Complex values are stored as h5py's native
 compound ``(r, i)`` type, which h5py reads back as complex.
+
+What the module holds: :class:`Store` (open a file; read sweeps; create, copy and delete
+them; the campaign group), :class:`SweepWriter` and :class:`StoreSink` (the engine's sinks),
+:class:`SweepLayout` with :func:`layout_to_dict` / :func:`layout_from_dict` (as plain data,
+what a campaign journal stores), the readers :func:`read_sweep`, :func:`read_sweeps`,
+:func:`read_dataframe`, and :func:`write_store_atomically`, a sinelab file written in one piece
+(through :mod:`sinelab.data.atomic`).
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
 import socket
 import time
 from dataclasses import dataclass
@@ -49,7 +61,9 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from sinelab.data.errors import ConfigError, StoreError
+from sinelab.data.atomic import atomic_path
+from sinelab.data.attributes import attr_value
+from sinelab.data.errors import StoreError
 from sinelab.data.frf import ChannelData, FRFDataset, FRFPoint, ResponseData, ResponseSpec
 
 FORMAT = "sinelab"
@@ -108,6 +122,48 @@ class SweepLayout:
     @property
     def units(self) -> dict[str, str]:
         return {c.name: c.unit for c in self.channels}
+
+
+def layout_to_dict(layout: SweepLayout) -> dict[str, Any]:
+    """The layout as plain data (JSON types only); :func:`layout_from_dict` inverts it."""
+    return {"channels": [{"name": c.name, "unit": c.unit} for c in layout.channels],
+            "responses": [{"name": r.name, "expression": r.expression}
+                          for r in layout.responses],
+            "flags": list(layout.flags), "harmonics": int(layout.harmonics),
+            "excitation_channel": layout.excitation_channel,
+            "excitation_unit": layout.excitation_unit,
+            "extra": [list(e) for e in layout.extra]}
+
+
+def layout_from_dict(data: Mapping[str, Any]) -> SweepLayout:
+    """The SweepLayout of :func:`layout_to_dict`'s dict (``extra`` optional)."""
+    try:
+        return SweepLayout(
+            channels=tuple(ChannelInfo(str(c["name"]), str(c["unit"]))
+                           for c in data["channels"]),
+            responses=tuple(ResponseSpec(str(r["name"]), str(r["expression"]))
+                            for r in data["responses"]),
+            flags=tuple(data["flags"]), harmonics=int(data["harmonics"]),
+            excitation_channel=str(data["excitation_channel"]),
+            excitation_unit=str(data["excitation_unit"]),
+            extra=tuple(tuple(e) for e in data.get("extra", ())))
+    except (KeyError, TypeError) as exc:
+        raise StoreError(f"sweep layout {dict(data)!r}: not a layout ({exc!r} missing or "
+                         "malformed)") from None
+
+
+#: columns of a campaign's /campaign/index: strings, then counts
+CAMPAIGN_TEXT_COLUMNS = ("variant", "sweep", "status", "params", "started_utc", "finished_utc")
+CAMPAIGN_COUNT_COLUMNS = ("points", "planned")
+
+
+@dataclass(frozen=True)
+class CampaignRecord:
+    """What a file's /campaign group holds: its attributes and its index, a list per
+    column of :data:`CAMPAIGN_TEXT_COLUMNS` and :data:`CAMPAIGN_COUNT_COLUMNS`."""
+
+    attrs: dict[str, Any]
+    index: dict[str, list]
 
 
 class Store:
@@ -228,7 +284,57 @@ class Store:
             })
         return out
 
+    def has_sweep(self, name: str) -> bool:
+        return "sweeps" in self.file and name in self.file["sweeps"]
+
+    def sweep_attrs(self, name: str, keys: Iterable[str] | None = None) -> dict[str, Any] | None:
+        """A sweep group's attributes as plain values (only ``keys``, those present, when
+        given); None when the file holds no sweep ``name``."""
+        if not self.has_sweep(name):
+            return None
+        a = self.file["sweeps"][name].attrs
+        return {k: attr_value(a[k]) for k in (a.keys() if keys is None else keys) if k in a}
+
+    def read_campaign(self) -> CampaignRecord | None:
+        """The file's campaign group (see the layout), None when it holds none."""
+        if "campaign" not in self.file or "index" not in self.file["campaign"]:
+            return None
+        g = self.file["campaign"]
+        idx = g["index"]
+        cols = {k: [attr_value(x) for x in idx[k][()]] for k in idx}
+        return CampaignRecord(attrs={k: attr_value(v) for k, v in g.attrs.items()},
+                              index=cols)
+
     # -- writing -----------------------------------------------------------------------
+    def copy_sweep(self, source: "Store", name: str) -> None:
+        """Copy sweep ``name`` from another open store, as it is there (HDF5 object copy,
+        no data rewritten), as this file's newest sweep."""
+        sweeps = self.file.require_group("sweeps")
+        if name in sweeps:
+            raise StoreError(f"{self.path}: a sweep named {name!r} exists already")
+        self.file.copy(source.file["sweeps"][name], sweeps, name=name)
+        sweeps[name].attrs["created_index"] = len(sweeps) - 1
+
+    def delete_sweep(self, name: str) -> None:
+        """Remove sweep ``name`` (absent: nothing to do)."""
+        if self.has_sweep(name):
+            del self.file["sweeps"][name]
+
+    def write_campaign(self, attrs: Mapping[str, Any], rows: Iterable[Mapping[str, Any]]) -> None:
+        """Create the file's campaign group: ``attrs`` and the index, one row per sweep,
+        each with every column of :data:`CAMPAIGN_TEXT_COLUMNS` and
+        :data:`CAMPAIGN_COUNT_COLUMNS`."""
+        h5py = _h5py()
+        rows = list(rows)
+        g = self.file.create_group("campaign")
+        g.attrs.update(dict(attrs))
+        idx = g.create_group("index")
+        for col in CAMPAIGN_TEXT_COLUMNS:
+            idx.create_dataset(col, data=np.array([r[col] for r in rows], dtype=object),
+                               dtype=h5py.string_dtype())
+        for col in CAMPAIGN_COUNT_COLUMNS:
+            idx.create_dataset(col, data=np.array([r[col] for r in rows], dtype=np.int64))
+
     def create_sweep(self, name: str, layout: SweepLayout, *, points_planned: int,
                      attrs: Mapping[str, Any]) -> "SweepWriter":
         """Create an empty sweep group (status ``partial``) and return its writer."""
@@ -398,17 +504,6 @@ class SweepWriter:
         self.store.file.flush()
 
 
-def attr_value(v: Any) -> Any:
-    """An HDF5 attribute as a plain Python value (str, list, int, float)."""
-    if isinstance(v, bytes):
-        return v.decode()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.generic):
-        return v.item()
-    return v
-
-
 def _read_group(g, name: str) -> FRFDataset:
     k = int(g.attrs["points_written"])
 
@@ -534,60 +629,25 @@ def check_new_names(path, names: Iterable[str]) -> None:
         )
 
 
-def remove_file(path) -> None:
-    try:
-        os.remove(path)
-    except FileNotFoundError:
-        pass
-
-
-def write_atomically(path, write, *, append: bool = False) -> None:
-    """Write a file in one piece: into a temporary copy in the same folder (of the existing
-    file when ``append``), then renamed over ``path``. ``write(store)`` gets the open
-    :class:`Store`. A crash or Ctrl-C leaves the old file (or none) untouched."""
+def write_store_atomically(path, write, *, append: bool = False, parameter: str = "path") -> None:
+    """Write a sinelab file in one piece: into a temporary file in the same folder (a copy
+    of the existing file when ``append``), then renamed over ``path``
+    (:func:`sinelab.data.atomic.atomic_path`). ``write(store)`` gets the open
+    :class:`Store`. A crash or Ctrl-C leaves the old file (or none) untouched; a missing
+    folder is a ConfigError naming ``parameter``."""
     import shutil
 
     out = Path(path)
-
-    def fill(tmp) -> None:
+    with atomic_path(out, parameter=parameter, placeholder=append) as tmp:
         if append:
             shutil.copyfile(out, tmp)
-        else:
-            os.remove(tmp)   # the empty placeholder: Store creates its own file
         with Store(tmp, "a" if append else "w") as store:
             write(store)
-
-    write_path_atomically(out, fill, option="output")
-
-
-def write_path_atomically(output, write, *, option: str = "--output") -> None:
-    """Write any file in one piece: ``write(tmp_path)`` writes a temporary file in the same
-    folder, which is then renamed over ``output`` (with the mode a plain ``open`` gives);
-    a crash or Ctrl-C leaves no half-written file. A missing folder is a ConfigError
-    naming ``option``."""
-    import tempfile
-
-    out = Path(output)
-    if not out.parent.is_dir():
-        raise ConfigError(f"{option} {output}: folder {out.parent} does not exist")
-    # .NAME.XXXX.tmp: what a campaign's clean-up after a kill looks for
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def check_target(path, name: str, names, what: str, *, append: bool = False,
                  overwrite: bool = False) -> None:
-    """Refuse, before any work, an output that :func:`write_atomically` should not write:
+    """Refuse, before any work, an output that :func:`write_store_atomically` should not write:
     a missing folder, a folder as the file, an existing file without ``append`` or
     ``overwrite``, or (appending) a ``name`` that ``names(h5file)`` already lists."""
     out = Path(path)

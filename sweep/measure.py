@@ -3,6 +3,10 @@
 Everything that can be refused is refused before the output file is touched: the config,
 the instrument's keys (by opening it), the plan against the instrument's limits, and
 sweep names that the file already holds.
+
+Also what every measured sweep group is made of, for :func:`run_config` and campaigns
+alike: :func:`layout_for` (its datasets) and :func:`sweep_attrs` (its config and
+instrument description).
 """
 
 from __future__ import annotations
@@ -36,6 +40,14 @@ def layout_for(instrument, cfg: SweepConfig) -> SweepLayout:
 
 #: the per-point count of repetitions (instruments with repeat flags; see the scheduler)
 REPEATS_EXTRA = (("repeats", "i8", "1"),)
+
+
+def sweep_attrs(instrument, cfg: SweepConfig) -> dict[str, Any]:
+    """The attributes every measured sweep group gets: the config (TOML and JSON), the
+    instrument's description (JSON) and the config's description."""
+    return {"config_toml": cfg.source, "config_json": cfg.to_json(),
+            "instrument_json": json.dumps(instrument.describe(), default=str),
+            "description": cfg.description}
 
 
 def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: bool = False,
@@ -77,13 +89,8 @@ def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: boo
             if output.exists():
                 output.unlink()
             mode = "w"
-        attrs: dict[str, Any] = {
-            "config_toml": cfg.source,
-            "config_json": cfg.to_json(),
-            "instrument_json": json.dumps(inst.describe(), default=str),
-            "description": cfg.description,
-            "config_path": str(cfg.path) if cfg.path else "",
-        }
+        attrs: dict[str, Any] = {**sweep_attrs(inst, cfg),
+                                 "config_path": str(cfg.path) if cfg.path else ""}
         with Store(output, mode) as store:
             sink = StoreSink(store, layout, attrs)
             if on_start is not None:

@@ -28,7 +28,10 @@ from click.testing import CliRunner
 
 from sinelab.data.journal import read_records, valid_length
 from sinelab.data.store import Store
-from sinelab.sweep.campaign.run import journal_dir, load_campaign, read_campaign_index
+from sinelab.data.frf import point_from_dict
+from sinelab.sweep.campaign.journal import journal_dir
+from sinelab.sweep.campaign.output import read_campaign_index
+from sinelab.sweep.campaign.spec import load_campaign
 from sinelab.sweep.cli.app import main
 
 # --------------------------------------------------------------------------------------
@@ -183,7 +186,8 @@ def journal_bytes(folder: Path) -> dict[str, bytes]:
 
 
 def journal_points(folder: Path) -> dict[str, list]:
-    return {p.stem: [r["point"] for r in read_records(p) if r["record"] == "point"]
+    return {p.stem: [point_from_dict(r["point"]) for r in read_records(p)
+                     if r["record"] == "point"]
             for p in sorted(folder.glob("*.rec"))}
 
 
@@ -443,14 +447,14 @@ def record_offsets(data: bytes) -> list[int]:
     return offsets
 
 
-@pytest.mark.parametrize("where", ["begin header", "begin payload", "empty file",
-                                   "floor record", "point header", "point payload",
-                                   "end record"])
+@pytest.mark.parametrize("where", ["format header", "begin header", "begin payload",
+                                   "empty file", "floor record", "point header",
+                                   "point payload", "end record"])
 def test_a_torn_journal_record_is_cut_and_remeasured(tmp_path, where):
     """What a kill in the middle of a journal append leaves (a record cut anywhere), made
     exactly: the torn record is dropped, its sweep resumes there (from scratch if the cut
-    is in the begin record, which is written again, or in the noise floor's) and nothing
-    before it changes."""
+    is in the journal's format header or the begin record, which are written again, or in
+    the noise floor's) and nothing before it changes."""
     runner = CliRunner()
     camp = lti_campaign(tmp_path, {"full": 1.0})
     out = tmp_path / "levels.h5"
@@ -458,12 +462,12 @@ def test_a_torn_journal_record_is_cut_and_remeasured(tmp_path, where):
     whole = file_arrays(out)["full"]
     rec = journal_dir(out) / "full.rec"
     data = rec.read_bytes()
-    offs = record_offsets(data)   # begin, noise floor, 6 points, end
-    assert len(offs) == 9
-    cut = {"begin header": 5, "begin payload": offs[1] - 7, "empty file": 0,
-           "floor record": offs[2] - 5, "point header": offs[5] + 3,
-           "point payload": offs[6] - 1, "end record": offs[8] + 20}[where]
-    kept = sum(1 for o in offs[2:8] if o + 12 <= cut and
+    offs = record_offsets(data)   # format header, begin, noise floor, 6 points, end
+    assert len(offs) == 10
+    cut = {"format header": 5, "begin header": offs[1] + 5, "begin payload": offs[2] - 7,
+           "empty file": 0, "floor record": offs[3] - 5, "point header": offs[6] + 3,
+           "point payload": offs[7] - 1, "end record": offs[9] + 20}[where]
+    kept = sum(1 for o in offs[3:9] if o + 12 <= cut and
                (offs[offs.index(o) + 1] <= cut))   # whole point records before the cut
     rec.write_bytes(data[:cut])
     out.unlink()

@@ -20,8 +20,9 @@ import h5py
 import pytest
 
 from sinelab.data.journal import Journal, read_records
-from sinelab.sweep.campaign.run import journal_dir, load_campaign, read_campaign_index, rebuild
-from sinelab.sweep.campaign.journal import measure_variant
+from sinelab.sweep.campaign.journal import journal_dir, measure_variant
+from sinelab.sweep.campaign.output import read_campaign_index, rebuild
+from sinelab.sweep.campaign.spec import load_campaign
 
 import test_campaign as campaign_tests
 
@@ -132,7 +133,7 @@ def file_points(path: Path) -> dict[str, tuple[str, list[float]]]:
 
 
 def journal_frequencies(folder: Path, sweep: str) -> list[float]:
-    return [r["point"].frequency_hz for r in read_records(folder / f"{sweep}.rec")
+    return [r["point"]["frequency_hz"] for r in read_records(folder / f"{sweep}.rec")
             if r["record"] == "point"]
 
 

@@ -11,6 +11,7 @@ readers these tests share.
 from __future__ import annotations
 
 import importlib.util
+import json
 import re
 
 import h5py
@@ -18,7 +19,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from sinelab.sweep.campaign.run import journal_dir, load_campaign, read_campaign_index
+from sinelab.sweep.campaign.journal import journal_dir
+from sinelab.sweep.campaign.output import read_campaign_index
+from sinelab.sweep.campaign.spec import load_campaign
 from sinelab.sweep.cli.app import main
 
 from test_campaign import (DRIVE_SWEEP, LTI_SWEEP, assert_identical, file_arrays,
@@ -165,6 +168,9 @@ def test_index_table_and_show(runner, tmp_path):
         for _, row in df.iterrows():
             g = f["sweeps"][row["sweep"]]
             assert g.attrs["variant"] == row["variant"]
+            assert json.loads(g.attrs["variant_overrides_json"]) == {
+                "excitation.amplitude": row["excitation.amplitude"],
+                "settling.periods": row["settling.periods"]}
             np.testing.assert_array_equal(g["amplitude"][()], row["excitation.amplitude"])
     shown = runner.invoke(main, ["show", str(out)])
     assert shown.exit_code == 0, shown.output
@@ -215,7 +221,7 @@ def test_predict_true_stores_the_prediction_of_sweep_predict(tmp_path, runner):
     prediction is the measured response within the measurement's own uncertainty (3 u +
     1e-6 relative, an independent check of what was stored)."""
     from sinelab.data.store import read_sweep
-    from sinelab.identify.df.predict import run_predictions
+    from sinelab.sweep.workflows.predictions import run_predictions
 
     write(tmp_path, "drive.toml", DRIVE_SWEEP)
     camp = write(tmp_path, "camp.toml", PREDICT_CAMPAIGN)
