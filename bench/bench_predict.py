@@ -29,7 +29,8 @@ def main():
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "support"))
+    tests = Path(__file__).resolve().parents[1] / "tests"
+    sys.path[:0] = [str(tests / "identify"), str(tests / "support")]   # test_describing, sinks
     from test_describing import hardening_loop
 
     cd = open_instrument({"kind": "sim:cd-drive"})

@@ -1,15 +1,19 @@
 """``sweep campaign``: many sweeps into one crash-proof HDF5 file (a command module of the
-``sweep`` CLI, registered by :mod:`sinelab.sweep.cli.app`; thin like it: parse, call
-:mod:`sinelab.sweep.campaign.run`, print progress).
+``sweep`` CLI, registered by :mod:`sinelab.sweep.cli.app`): parse, call
+:func:`sinelab.sweep.campaign.run.run_campaign` with one BLAS thread
+(:func:`sinelab.sweep.threads.one_blas_thread`: every executor then gives the same sweeps
+bit for bit), print progress.
 """
 
 from __future__ import annotations
 
-import contextlib
 import sys
 import time
 
 import click
+
+from sinelab.sweep.cli.flags import parameter_flags
+from sinelab.sweep.cli.format import fmt_s
 
 
 @click.command()
@@ -22,41 +26,28 @@ import click
 @click.option("--executor", type=click.Choice(["local", "dask"]), default="local", show_default=True)
 @click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
+@parameter_flags(output="--output", resume="--resume", overwrite="--force", jobs="--jobs",
+                 executor="--executor", scheduler="--scheduler")
 def campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet):
     """Measure every variant of CAMPAIGN (TOML) into one HDF5 file; crash-proof, resumable."""
+    from sinelab.data.errors import ConfigError
+    from sinelab.sweep.threads import one_blas_thread
+
     if resume and force:
         raise click.UsageError("--resume and --force exclude each other")
-    with _one_blas_thread():
+    if jobs < 1:
+        raise ConfigError(f"--jobs {jobs!r}: must be an integer >= 1")
+    if executor == "dask" and not scheduler:
+        raise ConfigError("--executor dask needs --scheduler ADDRESS (a running Dask scheduler)")
+    with one_blas_thread():
         _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet)
 
 
-@contextlib.contextmanager
-def _one_blas_thread():
-    """One BLAS thread in every process of a campaign, set before numpy is first imported:
-    the thread count changes the last bit of a demodulated result, and one thread is what
-    pool workers and Dask workers run, so every executor gives the same sweeps bit for
-    bit (and N processes on N cores do not oversubscribe them). Restored afterwards."""
-    import os
-
-    blas = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-    saved_env = {k: os.environ.get(k) for k in blas}
-    for k in blas:
-        os.environ.setdefault(k, "1")
-    try:
-        yield
-    finally:
-        for k, v in saved_env.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet):
-    from sinelab.sweep.cli.app import _fmt_s
-
     try:
-        from sinelab.sweep.campaign.run import journal_dir, load_campaign, run_campaign
+        from sinelab.sweep.campaign.journal import journal_dir
+        from sinelab.sweep.campaign.run import run_campaign
+        from sinelab.sweep.campaign.spec import load_campaign
 
         camp = load_campaign(campaign_file)
     except KeyboardInterrupt:   # while importing and validating: nothing written yet
@@ -106,4 +97,4 @@ def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, q
                    f"all in {journal_dir(output).name}); continue with --resume", err=True)
         sys.exit(130)
     click.echo(f"wrote campaign {camp.name} to {output}: {stats.measured} variants measured, "
-               f"{stats.skipped} already complete, {stats.points} points, {_fmt_s(stats.wall_s)}")
+               f"{stats.skipped} already complete, {stats.points} points, {fmt_s(stats.wall_s)}")

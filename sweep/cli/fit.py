@@ -1,6 +1,6 @@
 """``sweep fit``: models from measured FRFs (a second command module of the ``sweep``
-CLI, registered by :mod:`sinelab.sweep.cli.app`; thin like it: parse, call
-:mod:`sinelab.identify`, print).
+CLI, registered by :mod:`sinelab.sweep.cli.app`): parse, call :mod:`sinelab.identify.fit`,
+print.
 
 - ``--model cd-drive --free m,c,k``: the drive's physical parameters (any of m, c, k,
   omega_a, delay_s, fitted on the plant estimate P = OL/C = y/u, or on PS/OL through the loop)
@@ -15,6 +15,8 @@ CLI, registered by :mod:`sinelab.sweep.cli.app`; thin like it: parse, call
 from __future__ import annotations
 
 import click
+
+from sinelab.sweep.cli.flags import parameter_flags
 
 PLANT = ("m", "c", "k", "omega_a", "delay_s")
 NONLINEAR = ("alpha", "delta")
@@ -40,57 +42,12 @@ def _order(text: str) -> tuple[int, int]:
 
 def _datasets(path, sweeps):
     from sinelab.data.errors import ConfigError
-    from sinelab.identify.fit.plant import load_datasets
+    from sinelab.identify.fit.params import load_datasets
 
     measured = load_datasets(path, list(sweeps) if sweeps else None)
     if not measured:
         raise ConfigError(f"{path}: holds no measured sweeps to fit")
     return measured
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
-def write_rational_file(fit, path, *, source: str, response: str, sweeps,
-                        sample_rate_hz: float) -> None:
-    """The rational fit as TOML: a ``sim:lti`` ``[instrument]`` table (domain s), or the
-    discrete coefficients (domain z), with the poles, zeros and residuals as comments."""
-    from sinelab.data.store import write_path_atomically
-
-    lines = [f"# rational fit of {response} from {source} (sweeps: {', '.join(sweeps)})",
-             f"# orders {fit.num_order}/{fit.den_order}, domain {fit.domain}; residuals "
-             f"{fit.residual_rms_db:.3g} dB / {fit.residual_rms_deg:.3g} deg rms",
-             "# poles:  " + ", ".join(f"{p:.6g}" for p in fit.poles),
-             "# zeros:  " + ", ".join(f"{z:.6g}" for z in fit.zeros),
-             f'name = "{response}-rational"',
-             f'description = "rational fit of {response}, orders {fit.num_order}/{fit.den_order}"',
-             ""]
-    if fit.domain == "s" and fit.is_stable():
-        table = fit.as_instrument_table(fit.sample_rate_hz or sample_rate_hz)
-        lines.append("[instrument]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
-    else:
-        lines += ["[fit]", f'domain = "{fit.domain}"',
-                  f"sample_rate_hz = {_toml_value(float(fit.sample_rate_hz or 0.0))}",
-                  f"numerator = {_toml_value([float(x) for x in fit.numerator])}",
-                  f"denominator = {_toml_value([float(x) for x in fit.denominator])}",
-                  f"delay_s = {_toml_value(float(fit.delay_s))}"]
-    text = "\n".join(lines) + "\n"
-
-    def write(tmp):
-        with open(tmp, "w") as fh:
-            fh.write(text)
-
-    write_path_atomically(path, write, option="--output")
 
 
 @click.command("fit")
@@ -125,6 +82,14 @@ def write_rational_file(fit, path, *, source: str, response: str, sweeps,
               help="Also write the fitted model at the measured points (NAME-fit) into "
                    "this HDF5 file, for sweep report.")
 @click.option("--force", is_flag=True, help="Replace existing output files.")
+# (no output: the fit's writers name their own file parameters; the command checks
+# --output and --curves itself before fitting)
+@parameter_flags(free="--free", responses="--response", path="--output", output="--curves",
+                 overwrite="--force",
+                 response="--response", kind="--kind", method="--method",
+                 frequency_range_hz="--f-min/--f-max", num_order="--order",
+                 den_order="--order", max_order="--suggest-order", domain="--domain",
+                 delay_s="--delay", fit_delay="--delay", stable="--stable")
 def fit(input_file, output, model, free, responses, sweeps, kind, method, f_min, f_max,
         order, suggest, domain, delay, stable, curves, force):
     """Fit a model to the measured FRFs of IN.h5, print the estimates with their 95 %
@@ -149,13 +114,15 @@ def fit(input_file, output, model, free, responses, sweeps, kind, method, f_min,
         result = _fit_rational(data, responses, order, suggest, domain, delay, stable, band)
         response = responses[0]
         fs = float(data[0].metadata.get("sample_rate_hz", 0.0) or 48_000.0)
+        from sinelab.identify.fit.rational import write_rational_file
+
         write_rational_file(result, output, source=str(input_file), response=response,
                             sweeps=[d.name for d in data], sample_rate_hz=fs)
         click.echo(f"wrote {output}")
         curve_fit, curve_response = result, response
     else:
         result = _fit_drive(data, free, responses, kind, method, band)
-        from sinelab.identify.fit.plant import write_parameter_file
+        from sinelab.identify.fit.params import write_parameter_file
 
         write_parameter_file(result, output)
         click.echo(f"wrote {output} (use as [instrument] parameters = \"{output}\")")

@@ -1,6 +1,7 @@
-"""``sweep report`` and ``sweep reproduce``: reports of measured against predicted, and
-the reference paper reproduced (a command module of the ``sweep`` CLI, registered by
-:mod:`sinelab.sweep.cli.app`; thin like it).
+"""``sweep report`` and ``sweep reproduce``: reports of measured against predicted
+(:mod:`sinelab.identify.report`), and the reference paper reproduced
+(:mod:`sinelab.sweep.workflows.reproduce`, with one BLAS thread); a command module of the
+``sweep`` CLI, registered by :mod:`sinelab.sweep.cli.app`.
 """
 
 from __future__ import annotations
@@ -9,6 +10,9 @@ import sys
 import time
 
 import click
+
+from sinelab.sweep.cli.flags import parameter_flags
+from sinelab.sweep.cli.format import fmt_s
 
 
 @click.command("report")
@@ -27,6 +31,9 @@ import click
 @click.option("--thd-max", type=float, default=0.1, show_default=True,
               help="Describing-function validity: THD limit of the nonlinearity's input.")
 @click.option("--title", default=None, help="Report title (default: the campaign's name).")
+@parameter_flags(output="--output", fmt="--format", figures_dir="--figures",
+                 figure_format="--figure-format", tolerance_db="--tolerance-db",
+                 tolerance_deg="--tolerance-deg", thd_max="--thd-max", title="--title")
 def report(files, output, fmt, figures_dir, figure_format, tolerance_db, tolerance_deg,
            thd_max, title):
     """Measured against predicted, from FILES (campaigns, sweeps with their NAME-pred
@@ -55,6 +62,8 @@ def report(files, output, fmt, figures_dir, figure_format, tolerance_db, toleran
               help="Frequency points per sweep and dropout study (a quick look, not the "
                    "paper's grid; default as shipped).")
 @click.option("--pdf", is_flag=True, help="Also write report.pdf.")
+@parameter_flags(out_dir="--output-dir", jobs="--jobs", force="--force", points="--points",
+                 dropout_points="--points")
 def reproduce(paper, output_dir, jobs, force, points, pdf):
     """Reproduce a paper on the simulated instruments: PAPER = heertjes2006 runs the shipped
     campaign of Heertjes et al. (2006) with its predictions, the dropout study and the time
@@ -62,9 +71,7 @@ def reproduce(paper, output_dir, jobs, force, points, pdf):
     from pathlib import Path
 
     from sinelab.data.errors import ConfigError
-
-    from sinelab.sweep.cli.app import _fmt_s
-    from sinelab.sweep.cli.campaign import _one_blas_thread
+    from sinelab.sweep.threads import one_blas_thread
 
     out = Path(output_dir)
     if not out.parent.is_dir():
@@ -77,12 +84,12 @@ def reproduce(paper, output_dir, jobs, force, points, pdf):
         if isinstance(info, dict) and info.get("event") in ("start", "resume", "reused",
                                                            "finished"):
             ev = info["event"]
-            extra = f" in {_fmt_s(info['wall_s'])}" if "wall_s" in info else ""
+            extra = f" in {fmt_s(info['wall_s'])}" if "wall_s" in info else ""
             click.echo(f"{paper}: {stage} {ev}{extra}", err=True)
 
-    with _one_blas_thread():
-        from sinelab.sweep.workflows.paper import heertjes2006_report
+    with one_blas_thread():
         from sinelab.identify.report.html import write_report
+        from sinelab.sweep.workflows.paper import heertjes2006_report
         from sinelab.sweep.workflows.reproduce import run_heertjes2006
 
         try:
@@ -105,4 +112,4 @@ def reproduce(paper, output_dir, jobs, force, points, pdf):
     note = "" if points is None else f" (quick run with {points} points: not the paper's grid)"
     click.echo(f"wrote {out / 'report.html'}{' and report.pdf' if pdf else ''}: "
                f"{agree}/{len(rep.numbers)} quantities agree with the paper{note}, "
-               f"{_fmt_s(time.perf_counter() - t0)}")
+               f"{fmt_s(time.perf_counter() - t0)}")

@@ -22,12 +22,12 @@ re-measurement); an interrupted campaign is resumed; ``force=True`` redoes every
 file made with other settings (another ``points``) is refused with a ConfigError rather
 than silently replaced.
 
-Bit-identical campaigns need a one-thread BLAS in every process (``OMP_NUM_THREADS``,
-``OPENBLAS_NUM_THREADS``, ``MKL_NUM_THREADS`` = 1) set *before numpy is imported*, as
-``sweep campaign`` does for itself: a library function cannot arrange that, so a CLI
-calling this function should set them first. Without them the campaign's sweeps may
-differ from a ``jobs = 1`` run in the last bits, and this process does not measure beside
-its pool workers (see :mod:`sinelab.sweep.campaign.executors`).
+Bit-identical results need one BLAS thread in every process that computes (the thread
+count changes the last bit of a demodulated result): ``sweep reproduce`` runs this
+function inside :func:`sinelab.sweep.threads.one_blas_thread`, and so should a caller
+from Python that wants the command's numbers (``with one_blas_thread():
+run_heertjes2006(...)``). Without it the campaign's sweeps may differ from a ``jobs = 1``
+run in the last bits (see :mod:`sinelab.sweep.campaign.executors`).
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ import numpy as np
 
 from sinelab.data.errors import ConfigError, SinelabError
 
-from sinelab.sweep.workflows.targets import (HIGH, TableIRow, Target, campaign_targets, df_error_phasor,
-                                dropout_targets, model_targets)
+from sinelab.sweep.workflows.targets import (HIGH, TableIRow, Target, campaign_targets,
+                                             df_error_phasor, dropout_targets, model_targets)
 
 __all__ = ["FILES", "Reproduction", "SIMULATIONS", "TableIRow", "Target", "df_error_phasor",
            "reproduction_campaign", "reproduction_dropout", "reproduction_simulations",
@@ -146,11 +146,11 @@ def reproduction_campaign(points: int | None = None):
 
     Returns
     -------
-    sinelab.sweep.campaign.run.Campaign
+    sinelab.sweep.campaign.spec.Campaign
     """
     from sinelab.data import shipped_path
     from sinelab.data.validate import read_toml
-    from sinelab.sweep.campaign.run import campaign_from_table, load_campaign
+    from sinelab.sweep.campaign.spec import campaign_from_table, load_campaign
 
     points = _points(points)
     path = Path(shipped_path(CAMPAIGN))
@@ -212,13 +212,14 @@ def _json(value) -> Any:
 
 def _stale(path: Path, what: str) -> ConfigError:
     return ConfigError(f"{path}: holds {what} made with other settings (another points?); "
-                       "redo it with force=True (sweep reproduce --force), or use another folder")
+                       "redo it with force=True, or use another folder")
 
 
 def _campaign_state(camp, out: Path) -> str:
     """``"missing"``, ``"complete"`` (every sweep and prediction of this campaign, of the
     same variant keys), ``"stale"`` (a sweep of another key) or ``"partial"``."""
-    from sinelab.data.store import Store, attr_value
+    from sinelab.data.store import Store
+    from sinelab.data.attributes import attr_value
 
     if not out.exists():
         return "missing"
@@ -260,7 +261,8 @@ def _dropout_state(cfg, out: Path) -> str:
 
 
 def _simulations_state(cfgs: Mapping[str, Any], out: Path) -> str:
-    from sinelab.data.store import Store, attr_value
+    from sinelab.data.store import Store
+    from sinelab.data.attributes import attr_value
     from sinelab.data.timeseries import simulation_names
 
     if not out.exists():
@@ -279,7 +281,8 @@ def _simulations_state(cfgs: Mapping[str, Any], out: Path) -> str:
 
 def _campaign_run(camp, out: Path, jobs: int, force: bool, emit) -> None:
     from sinelab.identify.df.predict import PlanPredictor
-    from sinelab.sweep.campaign.run import journal_dir, run_campaign
+    from sinelab.sweep.campaign.journal import journal_dir
+    from sinelab.sweep.campaign.run import run_campaign
 
     resume = not force and journal_dir(out).is_dir()   # else nothing to resume: afresh
     emit("campaign", {"event": "resume" if resume else "start", "file": out})
@@ -288,7 +291,9 @@ def _campaign_run(camp, out: Path, jobs: int, force: bool, emit) -> None:
                      overwrite=not resume,
                      progress=lambda ev, info: emit("campaign", {"event": ev, "info": info}))
     except ConfigError as exc:
-        if resume and str(exc).startswith("--resume"):   # the journal is of other settings
+        # a refused resume (its message starts with the parameter): the journal is of
+        # other settings
+        if resume and str(exc).lstrip("-").startswith("resume"):
             raise _stale(out, f"a journal of campaign {camp.name!r}") from None
         raise
 

@@ -98,7 +98,7 @@ class TableIRow:
     ----------
     alpha : float
     crossover_hz, phase_margin_deg, gain_margin_db, modulus_margin : float
-        As computed (:func:`sinelab.identify.df.predict.margins_table`).
+        As computed (:func:`sinelab.sweep.workflows.predictions.margins_table`).
     paper_phase_margin_deg : float
         The paper's (35 and 23 deg for alpha = 0 and 10; NaN: lost in the extraction).
     reconstruction_phase_margin_deg, reconstruction_gain_margin_db : float
@@ -141,10 +141,10 @@ def df_error_phasor(instrument: Mapping[str, Any], amplitude_n: float, frequency
     from sinelab.instruments import open_instrument
 
     from sinelab.identify.df.describing import follow_branch, linearise, solve
-    from sinelab.identify.df.predict import loop_of
+    from sinelab.instruments.base import require_loop
 
     with open_instrument(dict(instrument)) as inst:
-        loop, program = loop_of(inst)
+        loop, program = require_loop(inst)
         lin = linearise(loop, program, [float(frequency_hz)], excitation="i", model=model)
         sol = solve(lin, loop.nonlinearity.nonlinearity, [float(amplitude_n)])
     gain = sol.gain[:, 0, follow_branch(sol)]          # (1, 1)
@@ -264,8 +264,7 @@ def model_targets() -> tuple[tuple[TableIRow, ...], list[Target]]:
     from sinelab.data import shipped_path
     from sinelab.instruments import open_instrument
     from sinelab.sweep.config import load_config
-
-    from sinelab.identify.df.predict import margins_table
+    from sinelab.sweep.workflows.predictions import margins_table
 
     cfg = load_config(shipped_path(NOMINAL))
     margins, circle = margins_table(cfg, TABLE_I_ALPHAS, model="continuous")

@@ -50,8 +50,8 @@ class Graph:
     private: list[tuple[str, int, str]] = field(default_factory=list)
 
 
-def module_name(path: Path) -> str:
-    rel = path.relative_to(ROOT).with_suffix("")
+def module_name(path: Path, root: Path = ROOT) -> str:
+    rel = path.relative_to(root).with_suffix("")
     parts = list(rel.parts)
     if parts[-1] == "__init__":
         parts.pop()
@@ -62,10 +62,10 @@ def is_package(path: Path) -> bool:
     return path.name == "__init__.py"
 
 
-def code_files() -> list[Path]:
+def code_files(root: Path = ROOT, folders=FOLDERS) -> list[Path]:
     out = []
-    for folder in FOLDERS:
-        out += [p for p in sorted((ROOT / folder).rglob("*.py")) if "__pycache__" not in p.parts]
+    for folder in folders:
+        out += [p for p in sorted((root / folder).rglob("*.py")) if "__pycache__" not in p.parts]
     return out
 
 
@@ -80,13 +80,14 @@ def subpackage(module: str, modules: dict[str, Path]) -> str:
     return module.rsplit(".", 1)[0]
 
 
-def read_graph() -> Graph:
+def read_graph(root: Path = ROOT, folders=FOLDERS) -> Graph:
+    """The graph of the code folders ``folders`` under ``root`` (the project's, by default)."""
     g = Graph()
-    files = code_files()
+    files = code_files(root, folders)
     for p in files:
-        g.modules[module_name(p)] = p
+        g.modules[module_name(p, root)] = p
     for p in files:
-        mod = module_name(p)
+        mod = module_name(p, root)
         pkg = mod if is_package(p) else mod.rsplit(".", 1)[0]
         tree = ast.parse(p.read_text(encoding="utf-8"), filename=str(p))
         edges = g.edges.setdefault(mod, {})

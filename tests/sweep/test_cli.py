@@ -22,13 +22,14 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pandas as pd
+import click
 import pytest
 from click.testing import CliRunner
 
 from sinelab.data.store import read_sweep, read_sweeps
 from sinelab.instruments.models import TransferFunction
-from sinelab.sweep.cli import app as cli
 from sinelab.sweep.cli.app import main
+from sinelab.sweep.cli.format import Progress
 from sinelab.sweep.config import load_config
 from sinelab.sweep.measure import run_config
 
@@ -174,6 +175,88 @@ def test_console_script_keeps_the_exit_status_and_skips_the_last_collection(smal
     assert "exists" in proc.stderr.splitlines()[0]
     with h5py.File(out, "r") as f:
         assert int(f["sweeps/lowpass"].attrs["points_written"]) == 8
+
+
+def test_python_m_runs_the_command():
+    proc = subprocess.run([sys.executable, "-m", "sinelab.sweep.cli", "--help"],
+                          capture_output=True, text=True, check=True)
+    assert proc.stdout.startswith("Usage:") and re.search(r"^\s+predict\s", proc.stdout, re.M)
+
+
+# --------------------------------------------------------------------------------------
+# the library's parameters named by the CLI's flags
+# --------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("message, table, expected", [
+    ("harmonics = 0: must be an integer from 1 to 64", {"harmonics": "--harmonics"},
+     "--harmonics 0: must be an integer from 1 to 64"),
+    ("resume = True: the journal is of campaign 'a'", {"resume": "--resume"},
+     "--resume: the journal is of campaign 'a'"),
+    ("o.h5: exists; use append=True to add or overwrite = True to replace it",
+     {"append": "--append", "overwrite": "--force"},
+     "o.h5: exists; use --append to add or --force to replace it"),
+    # only the parameters of the table, only as whole names, never config keys
+    ("frequencies.points = 1: must be an integer >= 2", {"points": "--points"},
+     "frequencies.points = 1: must be an integer >= 2"),
+    ("points = 1: must be >= 2 (see frequencies.points=True)", {"points": "--points"},
+     "--points 1: must be >= 2 (see frequencies.points=True)"),
+    ("harmonics_max = 3: too many", {"harmonics": "--harmonics"}, "harmonics_max = 3: too many"),
+    ("model = 'x': must be 'discrete'", {}, "model = 'x': must be 'discrete'"),
+])
+def test_flag_message_rules(message, table, expected):
+    from sinelab.sweep.cli.flags import flag_message
+
+    assert flag_message(message, table) == expected
+
+
+def test_every_declared_flag_is_an_option_of_its_command():
+    declared = 0
+    for name, command in main.commands.items():
+        table = getattr(command.callback, "parameter_flags", {})
+        opts = {o for p in command.params if isinstance(p, click.Option) for o in p.opts}
+        for parameter, flag in table.items():
+            assert set(flag.split("/")) <= opts, (name, parameter, flag)
+            declared += 1
+    assert declared > 30
+
+
+def test_a_library_error_naming_a_parameter_reaches_the_user_with_the_flag(runner,
+                                                                           small_config,
+                                                                           tmp_path):
+    """The library names its parameter (``harmonics = 0``, ``response = 'L'``); the user
+    of `sweep predict` / `sweep margins` reads the flag they typed, with the library's
+    own words after it."""
+    from sinelab.data.errors import ConfigError
+    from sinelab.identify.hb.predict import HBPredictor
+    from sinelab.sweep.workflows.predictions import margins_table
+
+    with pytest.raises(ConfigError) as exc:
+        HBPredictor(harmonics=0)
+    library = str(exc.value)
+    assert library.startswith("harmonics = 0: ")
+    out = tmp_path / "p.h5"
+    line = assert_refused(invoke(runner, "predict", small_config, "-o", out, "--method", "hb",
+                                 "--harmonics", "0"))
+    assert line == "error: --harmonics 0: " + library[len("harmonics = 0: "):]
+    assert not out.exists()
+
+    with pytest.raises(ConfigError) as exc:
+        margins_table(load_config(small_config), [0.0], response="L")
+    library = str(exc.value)
+    assert library.startswith("response = 'L': ")
+    line = assert_refused(invoke(runner, "margins", small_config, "--response", "L"))
+    assert line == "error: --response 'L': " + library[len("response = 'L': "):]
+
+
+def test_flags_that_need_each_other_are_checked_by_the_cli(runner, small_config, tmp_path):
+    out = tmp_path / "p.h5"
+    assert_refused(invoke(runner, "predict", small_config, "-o", out, "--method", "hb"),
+                   "--method hb needs --harmonics")
+    assert_refused(invoke(runner, "predict", small_config, "-o", out, "--harmonics", "5"),
+                   "--harmonics 5: only with --method hb")
+    assert_refused(invoke(runner, "margins", small_config, "--alpha", "0,x"),
+                   "--alpha '0,x'", "comma-separated")
+    assert not out.exists()
 
 
 # --------------------------------------------------------------------------------------
@@ -601,14 +684,14 @@ def test_export_refusals_write_nothing(runner, measured, tmp_path):
 
 def test_ctrl_c_keeps_the_completed_points_and_exits_130(runner, small_config, tmp_path,
                                                          monkeypatch):
-    original = cli._Progress.__call__
+    original = Progress.__call__
 
     def interrupted(self, plan, point, k, signal_s):
         original(self, plan, point, k, signal_s)
         if k == 3:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli._Progress, "__call__", interrupted)
+    monkeypatch.setattr(Progress, "__call__", interrupted)
     out = tmp_path / "cut.h5"
     result = invoke(runner, "run", small_config, "-o", out)
     assert result.exit_code == 130

@@ -15,9 +15,9 @@ from sinelab.data.errors import ConfigError
 from sinelab.data.store import read_sweep
 from sinelab.data.timeseries import read_simulation
 from sinelab.sweep.workflows.reproduce import (FILES, SIMULATIONS, df_error_phasor,
-                                        reproduction_simulations, run_heertjes2006)
+                                               reproduction_simulations, run_heertjes2006)
 from sinelab.identify.stability import margins
-from sinelab.sweep.campaign.run import read_campaign_index
+from sinelab.sweep.campaign.output import read_campaign_index
 
 POINTS, DROPOUT_POINTS = 12, 5
 
@@ -245,6 +245,7 @@ def test_sweep_reproduce_writes_the_papers_report(small, tmp_path):
     # 5, refused without --force, with one line and exit 2
     last = res.stderr.strip().splitlines()[-1]
     assert res.exit_code == 2 and last.startswith("error: ") and "--force" in last
+    assert "force=True" not in last   # the library's parameter, named by the CLI's flag
     assert "Traceback" not in res.output
     d = tmp_path / "paper"
     res = CliRunner().invoke(main, ["reproduce", "heertjes2006", "-o", str(d), "--points",
@@ -276,7 +277,7 @@ def test_sweep_reproduce_writes_the_papers_report(small, tmp_path):
 @pytest.mark.parametrize("args, words", [
     (["reproduce", "nosuchpaper", "-o", "x"], ["nosuchpaper"]),
     (["reproduce", "heertjes2006", "-o", "missing/x"], ["--output-dir", "does not exist"]),
-    (["reproduce", "heertjes2006", "-o", "x", "--points", "1"], ["points = 1"]),
+    (["reproduce", "heertjes2006", "-o", "x", "--points", "1"], ["--points 1:"]),
 ])
 def test_sweep_reproduce_bad_input(tmp_path, monkeypatch, args, words):
     from click.testing import CliRunner

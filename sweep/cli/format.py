@@ -1,0 +1,115 @@
+"""What the ``sweep`` commands print: durations, the progress line of a measurement, the
+one-line summaries of stored sweeps and simulations, notes on unsettled points, channel
+ranges.
+
+Every command module formats through these; none of them imports anything heavy (the
+objects they format come from the library at run time).
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import time
+
+import click
+
+__all__ = ["Progress", "channel_span", "fmt_s", "noise_limited_note", "simulation_line",
+           "summary_line"]
+
+
+def fmt_s(seconds: float) -> str:
+    """A duration: ``12.3 s`` below a minute, else ``m:ss`` or ``h:mm:ss``."""
+    seconds = max(0.0, float(seconds))
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h:d}:{m:02d}:{s:02d}" if h else f"{m:d}:{s:02d}"
+
+
+class Progress:
+    """Point k of n, frequency, ETA; a rewritten line on a terminal, sparse lines otherwise.
+
+    Called as the ``progress`` of :func:`sinelab.sweep.measure.run_config`
+    (``progress(plan, point, k, signal_s)``), on stderr; ``quiet`` counts without printing.
+    """
+
+    def __init__(self, plans, quiet: bool = False):
+        self.quiet = quiet
+        self.total = sum(len(p.points) for p in plans)
+        # the noise floor recorded before the first point counts in the time
+        self.floor_s = sum(p.floor_samples / p.sample_rate_hz for p in plans)
+        self.est_total = sum(p.point_time_s(q) for p in plans for q in p.points) + self.floor_s
+        self.done = 0
+        self.est_done = self.floor_s
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, plan, point, k, signal_s) -> None:
+        self.done += 1
+        self.est_done += plan.point_time_s(point)
+        if self.quiet:
+            return
+        now = time.perf_counter()
+        elapsed = now - self.t0
+        rate = elapsed / self.est_done if self.est_done > 0 else 0.0
+        eta = (self.est_total - self.est_done) * rate
+        line = (f"{plan.name}: point {k}/{len(plan.points)} ({self.done}/{self.total})  "
+                f"{point.frequency_hz:10.4g} Hz  elapsed {fmt_s(elapsed)}  ETA {fmt_s(eta)}")
+        final = self.done == self.total
+        if self.tty:
+            click.echo("\r" + line.ljust(100), nl=final, err=True)
+        elif final or now - self.last >= 2.0 or self.done == 1:
+            click.echo(line, err=True)
+            self.last = now
+
+
+def noise_limited_note(stats) -> str | None:
+    """Lines on the unsettled points (by reason), the points flagged excess_scatter, and
+    the settled points whose estimated transient exceeds the tolerance (within their own
+    noise), from the stats of :func:`sinelab.sweep.measure.run_config`; None when there is
+    nothing to say."""
+    lines = []
+    if stats.unsettled:
+        why = ", ".join(f"{n} {r or 'unknown'}" for r, n in sorted(
+            stats.reasons.items(), key=lambda kv: (-kv[1], kv[0])))
+        lines.append(f"note: {stats.unsettled} point(s) not settled within settling.max_s "
+                     f"({why}); diagnostics/reason in the file has it per point")
+    if stats.excess:
+        lines.append(f"note: {stats.excess} point(s) scatter more than the noise floor "
+                     "explains (flag excess_scatter): their uncertainty is their own scatter")
+    if stats.noise_limited:
+        lines.append(f"note: {stats.noise_limited} settled point(s) met the settling "
+                     f"tolerance only within their own noise: estimated transient up to "
+                     f"{stats.noise_limited_max:.2g} (relative); diagnostics/transient in "
+                     f"the file has it per point")
+    return "\n".join(lines) or None
+
+
+def summary_line(d: dict) -> str:
+    """One stored sweep, from its summary (:meth:`sinelab.data.store.Store.summaries`)."""
+    flagged = f", {d['unsettled']} unsettled" if d["unsettled"] else ""
+    return (f"{d['name']:<24} {d['kind']:<11} {d['status']:<8} {d['points']:>4}/"
+            f"{d['points_planned']:<4} points  {d['f_min_hz']:.4g}..{d['f_max_hz']:.4g} Hz  "
+            f"responses: {', '.join(d['responses']) or '-'}{flagged}  {d['started_utc']}")
+
+
+def simulation_line(d: dict) -> str:
+    """One stored simulation, from its summary
+    (:func:`sinelab.data.timeseries.simulation_summaries`)."""
+    fired = ", ".join(f"{k} (from {v * 1e3:.4g} ms)" for k, v in d["flags_fired"].items())
+    return (f"{d['name']:<24} {d['kind']:<11} {d['scenario_kind']:<9} {d['duration_s']:.4g} s "
+            f"({d['samples']} samples at {d['sample_rate_hz']:g} Hz)  channels: "
+            f"{', '.join(d['channels']) or '-'}  flags: {fired or 'none'}  {d['created_utc']}")
+
+
+def channel_span(names) -> str:
+    """``ai0..ai15`` for a contiguous run of more than two channels, else the names."""
+    parts = [re.fullmatch(r"([a-z]+)(\d+)", n) for n in names]
+    if names and all(parts) and len({m.group(1) for m in parts}) == 1:
+        nums = [int(m.group(2)) for m in parts]
+        if nums == list(range(nums[0], nums[0] + len(nums))) and len(nums) > 2:
+            return f"{names[0]}..{names[-1]}"
+    return ", ".join(names) or "-"
