@@ -19,6 +19,7 @@ A config has these tables (every key is checked; unknown keys are errors)::
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -29,7 +30,8 @@ from sinelab.data.errors import ConfigError
 from sinelab.data.frf import ResponseSpec, parse_responses
 from sinelab.data.validate import Section, check_name, parse_toml, read_toml
 
-from sinelab.sweep.plan import Integration, Ramp, Settling, SweepPlan, frequency_grid, make_plans
+from sinelab.sweep.plan import (Integration, Level, Ramp, Resolution, Settling, SweepPlan,
+                                frequency_grid, make_plans)
 
 TOP_LEVEL = ("name", "description", "instrument", "excitation", "frequencies", "settling",
              "integration", "responses")
@@ -70,6 +72,8 @@ class SweepConfig:
     ramp: Ramp
     responses: tuple[ResponseSpec, ...]
     description: str = ""
+    resolution: Resolution = field(default_factory=Resolution)
+    level: Level | None = None
     source: str = ""
     path: Path | None = None
     raw: dict = field(default_factory=dict)
@@ -79,7 +83,8 @@ class SweepConfig:
             name=self.name, sample_rate_hz=self.sample_rate_hz,
             excitation_channel=self.excitation_channel, frequency_hz=self.frequency_hz,
             amplitude=self.amplitude, direction=self.direction, settling=self.settling,
-            integration=self.integration, ramp=self.ramp)
+            integration=self.integration, ramp=self.ramp, resolution=self.resolution,
+            level=self.level)
 
     def to_json(self) -> str:
         """The config as parsed (TOML tables), as JSON, for the file's provenance."""
@@ -121,6 +126,16 @@ def config_from_table(table: Mapping[str, Any], *, source: str = "",
     amplitude = exc.raw("amplitude")
     ramp = Ramp(periods=exc.number("ramp_periods", 10.0, unit="periods", ge=0),
                 min_s=exc.number("ramp_min_s", 0.0, unit="s", ge=0))
+    level = None
+    if exc.has("level"):
+        lv = Section(exc.raw("level"), "excitation.level")
+        level = Level(channel=lv.string("channel"),
+                      target=lv.number("target", gt=0),
+                      tolerance=lv.number("tolerance", 0.01, gt=0, lt=1),
+                      max_amplitude=lv.number("max_amplitude", math.inf, gt=0),
+                      max_iterations=lv.number("max_iterations", 8, integer=True, ge=1,
+                                               le=100))
+        lv.finish()
     exc.finish()
 
     fr = Section(top.raw("frequencies"), "frequencies")
@@ -131,6 +146,13 @@ def config_from_table(table: Mapping[str, Any], *, source: str = "",
         list_hz = fr.numbers("list_hz", unit="Hz", gt=0)
     freqs = frequency_grid(start_hz=fr.raw("start_hz", None), stop_hz=fr.raw("stop_hz", None),
                            points=fr.raw("points", None), spacing=spacing, list_hz=list_hz)
+    resolution = Resolution(
+        mode=fr.string("resolution", "fixed", choices=("fixed", "auto")),
+        max_step_db=fr.number("max_step_db", 1.0, unit="dB", gt=0),
+        max_step_deg=fr.number("max_step_deg", 10.0, unit="deg", gt=0),
+        min_step_ratio=fr.number("min_step_ratio", 1.002, gt=1, lt=10),
+        max_points=fr.number("max_points", 2000, integer=True, ge=2, le=100_000),
+        monotonic=fr.boolean("monotonic", False))
     fr.finish()
 
     st = Section(top.raw("settling", {}), "settling")
@@ -158,6 +180,6 @@ def config_from_table(table: Mapping[str, Any], *, source: str = "",
         name=name, instrument=dict(inst), sample_rate_hz=float(fs), excitation_channel=channel,
         amplitude=amplitude, frequency_hz=freqs, direction=direction, settling=settling,
         integration=integration, ramp=ramp, responses=responses, description=description,
-        source=source, path=path, raw=dict(table))
+        source=source, path=path, raw=dict(table), resolution=resolution, level=level)
     cfg.plans()  # validates frequencies against the sample rate and the amplitude table
     return cfg

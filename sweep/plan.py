@@ -124,6 +124,111 @@ class Ramp:
         _nonneg("excitation.ramp_min_s", self.min_s, "s")
 
 
+@dataclass(frozen=True)
+class Resolution:
+    """Where the points go (``[frequencies] resolution``).
+
+    Parameters
+    ----------
+    mode : {"fixed", "auto"}
+        ``fixed``: the planned grid. ``auto``: the grid is the coarsest step, and the
+        sweep places further points where its responses change (see
+        :mod:`sinelab.sweep.resolution`).
+    max_step_db, max_step_deg : float
+        Largest change of every response's magnitude (dB) and phase (degrees) allowed
+        between neighbouring points.
+    min_step_ratio : float
+        Finest spacing: neighbouring frequencies differ by at least this ratio (> 1).
+    max_points : int
+        Most points of the sweep.
+    monotonic : bool
+        Every point in the sweep's direction, the next step chosen from the trend of the
+        last points, never going back (always so for ``direction = "up-down"``: nonlinear
+        jumps depend on the history).
+    """
+
+    mode: str = "fixed"
+    max_step_db: float = 1.0
+    max_step_deg: float = 10.0
+    min_step_ratio: float = 1.002
+    max_points: int = 2000
+    monotonic: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("fixed", "auto"):
+            raise ConfigError(f"frequencies.resolution = {self.mode!r}: must be 'fixed' or "
+                              "'auto'")
+        for key, unit in (("max_step_db", "dB"), ("max_step_deg", "deg")):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                    v > 0 and math.isfinite(v)):
+                raise ConfigError(f"frequencies.{key} = {v!r}: must be a number > 0 ({unit})")
+        r = self.min_step_ratio
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (
+                1 < r < 10 and math.isfinite(r)):
+            raise ConfigError(f"frequencies.min_step_ratio = {r!r}: must be a number > 1 "
+                              "and < 10 (ratio of neighbouring frequencies)")
+        if not (isinstance(self.max_points, int) and not isinstance(self.max_points, bool)
+                and 2 <= self.max_points <= 100_000):
+            raise ConfigError(f"frequencies.max_points = {self.max_points!r}: must be an "
+                              "integer from 2 to 100000")
+        if not isinstance(self.monotonic, bool):
+            raise ConfigError(f"frequencies.monotonic = {self.monotonic!r}: must be true or "
+                              "false")
+
+    @property
+    def auto(self) -> bool:
+        return self.mode == "auto"
+
+
+@dataclass(frozen=True)
+class Level:
+    """Source auto level (``[excitation.level]``): at each point the excitation amplitude
+    is adjusted until ``channel``'s fundamental has the peak amplitude ``target`` within
+    ``tolerance`` (see :mod:`sinelab.sweep.level`).
+
+    Parameters
+    ----------
+    channel : str
+        Any recorded channel (checked against the instrument before the run).
+    target : float
+        Peak amplitude of that channel's fundamental, in its unit (> 0).
+    tolerance : float
+        Relative (0 < tolerance < 1).
+    max_amplitude : float
+        Never drive above this (excitation unit; inf: the output's full scale).
+    max_iterations : int
+        Most amplitude adjustments at one point.
+    """
+
+    channel: str
+    target: float
+    tolerance: float = 0.01
+    max_amplitude: float = math.inf
+    max_iterations: int = 8
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.channel, str) or not self.channel:
+            raise ConfigError(f"excitation.level.channel = {self.channel!r}: must be the "
+                              "name of a recorded channel")
+        t = self.target
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (
+                t > 0 and math.isfinite(t)):
+            raise ConfigError(f"excitation.level.target = {t!r}: must be a number > 0 (peak "
+                              "amplitude, the channel's unit)")
+        tol = self.tolerance
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 < tol < 1):
+            raise ConfigError(f"excitation.level.tolerance = {tol!r}: must be a number > 0 "
+                              "and < 1 (relative)")
+        m = self.max_amplitude
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not m > 0:
+            raise ConfigError(f"excitation.level.max_amplitude = {m!r}: must be a number > 0 "
+                              "(excitation unit)")
+        if not (isinstance(self.max_iterations, int) and 1 <= self.max_iterations <= 100):
+            raise ConfigError(f"excitation.level.max_iterations = {self.max_iterations!r}: "
+                              "must be an integer from 1 to 100")
+
+
 def _nonneg(name: str, value, unit: str) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
             value >= 0 and math.isfinite(value)):
@@ -157,6 +262,9 @@ class PointPlan:
     settle_blocks_min: int
     settle_blocks_max: int
     harmonics_valid: int
+    #: how the point was placed: "grid" (planned), "inserted" (auto resolution, between
+    #: two measured points), "stepped" (auto resolution, monotonic: from the trend)
+    placement: str = "grid"
 
 
 @dataclass(frozen=True, eq=False)
@@ -182,6 +290,12 @@ class SweepPlan:
     #: samples of noise floor recorded before this sweep (the run's first; see
     #: :func:`floor_samples`)
     floor_samples: int = 0
+    #: where the points go (auto resolution places points beyond ``points``, the coarse grid)
+    resolution: Resolution = field(default_factory=Resolution)
+    #: source auto level, or None (the planned amplitudes)
+    level: Level | None = None
+    #: the excitation amplitude as configured (number or table), for points placed later
+    amplitude_spec: object = None
 
     @property
     def frequency_hz(self) -> np.ndarray:
@@ -190,6 +304,16 @@ class SweepPlan:
     @property
     def amplitude(self) -> np.ndarray:
         return np.array([p.amplitude for p in self.points])
+
+    def point_at(self, frequency_hz: float, index: int, placement: str) -> PointPlan:
+        """A point of this plan at another frequency (auto resolution), timed as the
+        planned points are, with the configured amplitude there."""
+        spec = self.amplitude_spec if self.amplitude_spec is not None else (
+            self.points[0].amplitude if self.points else 1.0)
+        amp = float(amplitude_at(spec, np.array([float(frequency_hz)]))[0])
+        p = _point(index, float(frequency_hz), amp, self.sample_rate_hz, self.settling,
+                   self.integration)
+        return dataclasses.replace(p, placement=placement)
 
     def point_time_s(self, p: PointPlan, which: str = "min") -> float:
         settle = p.settle_blocks_min if which == "min" else p.settle_blocks_max
@@ -348,7 +472,8 @@ def ramp_blocks_for(ramp: Ramp, point: PointPlan) -> int:
 def make_plans(*, name: str, sample_rate_hz: float, excitation_channel: str,
                frequency_hz: np.ndarray, amplitude, direction: str = "up",
                settling: Settling = Settling(), integration: Integration = Integration(),
-               ramp: Ramp = Ramp()) -> tuple[SweepPlan, ...]:
+               ramp: Ramp = Ramp(), resolution: Resolution = Resolution(),
+               level: Level | None = None) -> tuple[SweepPlan, ...]:
     """Validated plans, one per direction (``"up-down"`` gives two: ``NAME-up``, ``NAME-down``).
 
     Parameters
@@ -356,10 +481,17 @@ def make_plans(*, name: str, sample_rate_hz: float, excitation_channel: str,
     frequency_hz : ndarray
         Requested frequencies, strictly increasing, Hz (see :func:`frequency_grid`).
     amplitude : float or dict
-        Excitation amplitude, scalar or table (see :func:`amplitude_at`).
+        Excitation amplitude, scalar or table (see :func:`amplitude_at`); with ``level``,
+        the first point's starting amplitude.
+    resolution : Resolution
+        ``frequency_hz`` is the coarse grid under auto resolution; an up-down sweep is then
+        always monotonic.
+    level : Level or None
     """
     if direction not in ("up", "down", "up-down"):
         raise ConfigError(f"frequencies.direction = {direction!r}: must be 'up', 'down' or 'up-down'")
+    if resolution.auto and direction == "up-down" and not resolution.monotonic:
+        resolution = dataclasses.replace(resolution, monotonic=True)
     if not (isinstance(sample_rate_hz, (int, float)) and math.isfinite(sample_rate_hz)
             and sample_rate_hz > 0):
         raise ConfigError(f"instrument.sample_rate_hz = {sample_rate_hz!r}: must be a number > 0 (Hz)")
@@ -377,7 +509,8 @@ def make_plans(*, name: str, sample_rate_hz: float, excitation_channel: str,
             name=f"{name}-{d}" if direction == "up-down" else name, direction=d,
             sample_rate_hz=float(sample_rate_hz), excitation_channel=excitation_channel,
             points=ordered, settling=settling, integration=integration, ramp=ramp,
-            ramp_blocks=ramp_blocks, ramp_in=i == 0, ramp_out=i == len(directions) - 1))
+            ramp_blocks=ramp_blocks, ramp_in=i == 0, ramp_out=i == len(directions) - 1,
+            resolution=resolution, level=level, amplitude_spec=amplitude))
     n = floor_samples(plans)
     if n:
         plans[0] = dataclasses.replace(plans[0], floor_samples=n)
