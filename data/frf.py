@@ -22,7 +22,7 @@ sweep read back, :class:`FRFDataset` with its :class:`ChannelData` and :class:`R
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Mapping
 
 import numpy as np
@@ -322,6 +322,35 @@ class FRFDataset:
                 ud = self.channels[denominator].uncertainty[:, 0]
                 u = np.abs(r) * np.sqrt((un / np.abs(num)) ** 2 + (ud / np.abs(den)) ** 2)
         return sign * r, u
+
+    def by_frequency(self) -> "FRFDataset":
+        """The points sorted by frequency in the sweep's direction: descending when
+        ``metadata["direction"]`` is ``"down"``, else ascending (stable), the order a fixed
+        grid is measured in. An auto-resolution sweep is stored in measured order (its
+        inserted points after the grid); readers that need ordered frequencies
+        (interpolation, crossings, unwrapped phase, plots) read it through this. Returns
+        the dataset itself when its points are in that order already (every fixed-grid
+        sweep).
+        """
+        f = np.asarray(self.frequency_hz, dtype=float)
+        down = self.metadata.get("direction") == "down"
+        d = np.diff(f)
+        if f.size < 2 or (np.all(d <= 0) if down else np.all(d >= 0)):
+            return self
+        order = np.argsort(-f if down else f, kind="stable")
+        channels = {k: replace(c, phasor=c.phasor[order], uncertainty=c.uncertainty[order],
+                               dc=c.dc[order], noise_rms=c.noise_rms[order],
+                               thd=c.thd[order], snr_db=c.snr_db[order],
+                               noise_floor=None if c.noise_floor is None
+                               else c.noise_floor[order])
+                    for k, c in self.channels.items()}
+        responses = {k: replace(r, value=r.value[order], uncertainty=r.uncertainty[order])
+                     for k, r in self.responses.items()}
+        return replace(self, frequency_hz=f[order], amplitude=self.amplitude[order],
+                       channels=channels, responses=responses,
+                       diagnostics={k: np.asarray(v)[order]
+                                    for k, v in self.diagnostics.items()},
+                       covariance=None if self.covariance is None else self.covariance[order])
 
     def to_dataframe(self):
         """One row per point: frequency, amplitude, every response (re, im, dB, deg, u),

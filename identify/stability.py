@@ -194,7 +194,9 @@ def g_from_linear_limits(ps_low, c_low, c_high, alpha: float):
 
 def dataset_margins(dataset, response: str = "OL") -> Margins:
     """:func:`margins` of a measured or predicted open-loop response in an FRFDataset,
-    with the measured uncertainty propagated."""
+    with the measured uncertainty propagated (the points in frequency order,
+    :meth:`~sinelab.data.frf.FRFDataset.by_frequency`)."""
+    dataset = dataset.by_frequency()
     r = dataset.response(response)
     return margins(dataset.frequency_hz, r.value, r.uncertainty)
 

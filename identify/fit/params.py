@@ -49,7 +49,8 @@ def load_datasets(path, names: Sequence[str] | None = None) -> list[FRFDataset]:
             if n not in measured:
                 raise ConfigError(f"sweep {n!r} is not a measured sweep of {path}; "
                                   f"measured sweeps: {', '.join(measured) or 'none'}")
-        return [store.read(n) for n in pick]
+        # in frequency order (an auto-resolution sweep is stored as measured)
+        return [store.read(n).by_frequency() for n in pick]
 
 
 # -- parameter sets ----------------------------------------------------------------------

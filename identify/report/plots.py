@@ -40,6 +40,7 @@ def bode(datasets: Sequence, responses: Sequence[str] | None = None, axes=None):
     curves = 0
     units = set()
     for ds in datasets:
+        ds = ds.by_frequency()     # an auto-resolution sweep is stored as measured
         names = list(responses) if responses else list(ds.responses)
         for name in names:
             r = ds.response(name)

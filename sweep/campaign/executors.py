@@ -296,7 +296,10 @@ class DaskExecutor:
             # what the journals hold decides what the worker measures (as measure_variant)
             full = {s: folder.state(s) for s in v.sweep_names()}
             end_full_sweeps(v.plans, full, folder.append)
-            states = {s: {"complete": st.complete, "points": st.n}
+            auto = {pl.name for pl in v.plans if pl.resolution.auto}
+            states = {s: {"complete": st.complete, "points": st.n,
+                          # an auto sweep resumes from its points (resumed_points)
+                          **({"prior": st.points} if s in auto and not st.complete else {})}
                       for s, st in full.items() if st.begin is not None}
             futs[self.client.submit(collect_variant, v.table, states, dict(v.overrides),
                                     pure=False)] = \

@@ -43,7 +43,7 @@ from sinelab.sweep.campaign.spec import Campaign, Variant, manifest, variant_fro
 __all__ = ["MANIFEST", "SYNC_INTERVAL_S", "JournalFolder", "JournalSink", "SweepState",
            "collect_variant", "end_full_sweeps", "journal_collected", "journal_dir",
            "measure_variant",
-           "remaining_plans", "variant_layout_and_attrs"]
+           "remaining_plans", "resumed_points", "variant_layout_and_attrs"]
 
 #: a campaign journal fsync-s its appends at most this often (and when closed); a kill
 #: loses nothing appended, a power cut at most the last half second of simulated points
@@ -275,8 +275,29 @@ def remaining_plans(plans, states: Mapping[str, Any]) -> list:
         complete, done = ((st.complete, st.n) if isinstance(st, SweepState)
                           else (st["complete"], int(st["points"])))
         if not complete:
-            todo.append(replace(plan, points=plan.points[done:]) if done else plan)
+            # an auto-resolution sweep places its points from those it has: it resumes
+            # whole, with its journaled points as the engine's prior (resumed_points)
+            keep = plan if plan.resolution.auto else replace(plan, points=plan.points[done:])
+            todo.append(keep if done else plan)
     return todo
+
+
+def resumed_points(plans, states: Mapping[str, Any]) -> dict[str, list]:
+    """The journaled points of the partial auto-resolution sweeps among ``plans``, by name:
+    the ``prior`` of :meth:`sinelab.sweep.scheduler.Engine.run`, which replays their
+    placement and carries on as the uninterrupted run would have. ``states`` as for
+    :func:`remaining_plans` (a Dask worker's dicts carry ``"prior"``, the points)."""
+    out = {}
+    for plan in plans:
+        st = states.get(plan.name)
+        if st is None or not plan.resolution.auto:
+            continue
+        if isinstance(st, SweepState):
+            if not st.complete and st.n:
+                out[plan.name] = list(st.points or ())
+        elif not st["complete"] and st.get("prior"):
+            out[plan.name] = list(st["prior"])
+    return out
 
 
 def end_full_sweeps(plans, states: Mapping[str, SweepState],
@@ -286,8 +307,10 @@ def end_full_sweeps(plans, states: Mapping[str, SweepState],
     (and mark its state complete) instead of leaving it partial for ever."""
     for plan in plans:
         st = states.get(plan.name)
+        # (an auto-resolution sweep's count is decided while measuring: its resumed
+        # engine finds out, replaying its placement, and ends it)
         if (st is not None and st.begin is not None and not st.complete
-                and st.n >= len(plan.points)):
+                and not plan.resolution.auto and st.n >= len(plan.points)):
             append(plan.name, {"record": "end", "status": "complete", "finished_utc": utc_now()})
             st.complete = True
 
@@ -332,7 +355,8 @@ def measure_variant(table: Mapping[str, Any], folder, progress=None,
             layout, attrs = variant_layout_and_attrs(inst, variant)
             Engine(inst, variant.config.responses, progress).run(
                 todo, JournalSink(fold, variant, layout, attrs,
-                                  journals={p.name: journals[p.name] for p in todo}))
+                                  journals={p.name: journals[p.name] for p in todo}),
+                prior=resumed_points(plans, states))
     finally:
         for j in journals.values():
             j.close()
@@ -380,7 +404,8 @@ def collect_variant(table: Mapping[str, Any],
     with open_instrument(variant.config.instrument) as inst:
         layout, attrs = variant_layout_and_attrs(inst, variant)
         if todo:
-            Engine(inst, variant.config.responses).run(todo, sink)
+            Engine(inst, variant.config.responses).run(
+                todo, sink, prior=resumed_points(variant.plans, states or {}))
     return {"points": sink.points, "layout": layout, "attrs": attrs, "floors": sink.floors}
 
 

@@ -33,37 +33,89 @@ class Progress:
 
     Called as the ``progress`` of :func:`sinelab.sweep.measure.run_config`
     (``progress(plan, point, k, signal_s)``), on stderr; ``quiet`` counts without printing.
+    Call :meth:`finish` when the run is over (it ends the line).
+
+    Under auto resolution (:mod:`sinelab.sweep.resolution`) the count of points is
+    decided while measuring: the line reads ``point k (n planned, up to max_points)`` and
+    says how the point was placed. Its ETA is that of the planned points still to come,
+    at the rate so far: for a stepped (monotonic) sweep scaled by the points measured per
+    planned point passed (``~``); for an inserting sweep the grid's, ``+ refinement``
+    while the grid lasts, then ``refining`` (the passes end when every interval is
+    within the limits).
     """
 
     def __init__(self, plans, quiet: bool = False):
         self.quiet = quiet
         self.total = sum(len(p.points) for p in plans)
+        self.auto = any(p.resolution.auto for p in plans)
         # the noise floor recorded before the first point counts in the time
         self.floor_s = sum(p.floor_samples / p.sample_rate_hz for p in plans)
         self.est_total = sum(p.point_time_s(q) for p in plans for q in p.points) + self.floor_s
         self.done = 0
         self.est_done = self.floor_s
+        # auto resolution: the planned points passed, and their estimated time
+        self.grid_done = 0
+        self.est_grid = self.floor_s
         self.t0 = time.perf_counter()
         self.last = 0.0
+        self.line = ""
+        self.shown = True
         self.tty = sys.stderr.isatty()
 
     def __call__(self, plan, point, k, signal_s) -> None:
         self.done += 1
-        self.est_done += plan.point_time_s(point)
+        t = plan.point_time_s(point)
+        self.est_done += t
+        auto = plan.resolution.auto
+        if not auto or point.placement == "grid":
+            self.grid_done += 1
+            self.est_grid += t
         if self.quiet:
             return
         now = time.perf_counter()
         elapsed = now - self.t0
         rate = elapsed / self.est_done if self.est_done > 0 else 0.0
-        eta = (self.est_total - self.est_done) * rate
-        line = (f"{plan.name}: point {k}/{len(plan.points)} ({self.done}/{self.total})  "
-                f"{point.frequency_hz:10.4g} Hz  elapsed {fmt_s(elapsed)}  ETA {fmt_s(eta)}")
-        final = self.done == self.total
+        if not self.auto:
+            eta = fmt_s((self.est_total - self.est_done) * rate)
+        else:
+            left = max(self.est_total - self.est_grid, 0.0) * rate
+            if auto and plan.resolution.monotonic:
+                density = ((self.est_done - self.floor_s) / (self.est_grid - self.floor_s)
+                           if self.est_grid > self.floor_s else 1.0)
+                eta = "~" + fmt_s(left * density)
+            elif self.grid_done < self.total:
+                eta = fmt_s(left) + " + refinement"
+            else:
+                eta = "refining"
+        if auto:
+            count = (f"point {k} ({len(plan.points)} planned, up to "
+                     f"{plan.resolution.max_points}, {point.placement})")
+        else:
+            count = f"point {k}/{len(plan.points)} ({self.done}/{self.total})"
+        line = (f"{plan.name}: {count}  {point.frequency_hz:10.4g} Hz  elapsed "
+                f"{fmt_s(elapsed)}  ETA {eta}")
+        final = not self.auto and self.done == self.total
+        self.line = line
         if self.tty:
             click.echo("\r" + line.ljust(100), nl=final, err=True)
+            self.shown = final
         elif final or now - self.last >= 2.0 or self.done == 1:
             click.echo(line, err=True)
             self.last = now
+            self.shown = True
+        else:
+            self.shown = False
+
+    def finish(self) -> None:
+        """End the progress line (auto resolution decides the last point while
+        measuring); nothing when it is ended already."""
+        if self.quiet or self.shown or not self.line:
+            return
+        if self.tty:
+            click.echo("", err=True)
+        else:
+            click.echo(self.line, err=True)
+        self.shown = True
 
 
 def noise_limited_note(stats) -> str | None:
@@ -80,6 +132,10 @@ def noise_limited_note(stats) -> str | None:
     if stats.excess:
         lines.append(f"note: {stats.excess} point(s) scatter more than the noise floor "
                      "explains (flag excess_scatter): their uncertainty is their own scatter")
+    if getattr(stats, "unresolved", 0):
+        lines.append(f"note: auto resolution left {stats.unresolved} interval(s) changing by "
+                     "more than max_step_db / max_step_deg (at min_step_ratio, a jump, or "
+                     "max_points reached)")
     if stats.noise_limited:
         lines.append(f"note: {stats.noise_limited} settled point(s) met the settling "
                      f"tolerance only within their own noise: estimated transient up to "

@@ -41,6 +41,7 @@ def _measure(cfg, output, *, append=False, force=False, quiet=False):
     try:
         stats = run_config(cfg, output, append=append, overwrite=force, progress=progress,
                            on_start=started)
+        progress.finish()
     except KeyboardInterrupt:
         kept = ""
         try:
@@ -102,7 +103,19 @@ def plan(config, points):
         lo, hi = p.estimate_s()
         total_lo += lo
         total_hi += hi
-        click.echo(f"sweep {p.name} ({p.direction}): {len(p.points)} points")
+        res = p.resolution
+        if res.auto:
+            how = ("stepped monotonically in the sweep's direction from the trend of the "
+                   "last points" if res.monotonic else "inserted after the grid where a "
+                   "step is too big")
+            click.echo(f"sweep {p.name} ({p.direction}): {len(p.points)} points on the "
+                       f"coarse grid; resolution auto: the rest is decided while measuring "
+                       f"({how}) until every response changes by at most "
+                       f"{res.max_step_db:g} dB and {res.max_step_deg:g} deg between "
+                       f"neighbours, never closer than a ratio of {res.min_step_ratio:g}, "
+                       f"at most {res.max_points} points in all")
+        else:
+            click.echo(f"sweep {p.name} ({p.direction}): {len(p.points)} points")
         if p.floor_samples:
             click.echo(f"  noise floor first: {fmt_s(p.floor_samples / p.sample_rate_hz)} "
                        "with the excitation at zero (settling.noise_floor_s, lengthened to "
@@ -118,11 +131,21 @@ def plan(config, points):
                 click.echo(f"  {q.index + 1:>4} {q.frequency_hz:>13.6g} {q.amplitude:>11.4g} "
                            f"{q.periods_per_block:>11} {q.block_samples:>11} {settle:>12} "
                            f"{q.integration_blocks:>7} {t:>17}")
+    auto = any(p.resolution.auto for p in plans)
+    of = " of the coarse grid" if auto else ""
     if abs(total_hi - total_lo) < 1e-12:
-        click.echo(f"estimated measurement time: {fmt_s(total_lo)} (excitation time)")
+        click.echo(f"estimated measurement time{of}: {fmt_s(total_lo)} (excitation time)")
     else:
-        click.echo(f"estimated measurement time: {fmt_s(total_lo)} to {fmt_s(total_hi)} "
-                   "(excitation time; adaptive settling decides)")
+        click.echo(f"estimated measurement time{of}: {fmt_s(total_lo)} to "
+                   f"{fmt_s(total_hi)} (excitation time; adaptive settling decides)")
+    if auto:
+        # the points auto resolution may add, at the grid's mean (shortest) point time
+        extra = [(max(p.resolution.max_points - len(p.points), 0),
+                  sum(p.point_time_s(q) for q in p.points) / max(len(p.points), 1))
+                 for p in plans if p.resolution.auto]
+        click.echo(f"auto resolution may add up to {sum(n for n, _ in extra)} points, about "
+                   f"{fmt_s(sum(n * t for n, t in extra))} more at the grid's mean point "
+                   "time; the file's points_planned is the coarse grid's count")
 
 
 @click.command()
@@ -170,7 +193,7 @@ def export(file, sweep_name, output, uncertainty):
     """Export one sweep's responses to CSV: frequency_hz, R_re, R_im, R_mag_db, R_phase_deg."""
     from sinelab.data.store import read_sweep
 
-    ds = read_sweep(file, sweep_name)
+    ds = read_sweep(file, sweep_name).by_frequency()   # auto resolution: stored as measured
     import pandas as pd
 
     cols = {"frequency_hz": ds.frequency_hz}

@@ -46,7 +46,7 @@ DEFAULTS = {
 
 
 def test_the_examples_are_shipped():
-    assert {"demo.toml", "resonance.toml"} <= set(EXAMPLES)
+    assert {"demo.toml", "resonance.toml", "resonance-auto.toml"} <= set(EXAMPLES)
 
 
 @pytest.mark.parametrize("name", EXAMPLES)
