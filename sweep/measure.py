@@ -20,6 +20,8 @@ from sinelab.data.store import ChannelInfo, Store, StoreSink, SweepLayout, check
 from sinelab.instruments import open_instrument
 
 from sinelab.sweep.config import SweepConfig
+from sinelab.sweep.level import LEVEL_EXTRA, LEVEL_FLAG
+from sinelab.sweep.resolution import PLACEMENT_EXTRA
 from sinelab.sweep.scheduler import Engine, ProgressFn, RunStats, check_plans
 
 #: flags the engine adds to the instrument's own
@@ -27,15 +29,23 @@ ENGINE_FLAGS = ("excess_scatter",)
 
 
 def layout_for(instrument, cfg: SweepConfig) -> SweepLayout:
+    """The datasets of a measured sweep of ``cfg`` on ``instrument``: a levelled sweep
+    (``[excitation.level]``) also has the ``level_unreached`` flag and the diagnostics
+    :data:`~sinelab.sweep.level.LEVEL_EXTRA`; an instrument with repeat flags the
+    ``repeats`` count; an auto-resolution sweep the per-point ``placement``
+    (:data:`~sinelab.sweep.resolution.PLACEMENT_EXTRA`)."""
     out = next(o for o in instrument.outputs if o.name == cfg.excitation_channel)
+    levelled = cfg.level is not None
     return SweepLayout(
         channels=tuple(ChannelInfo(c.name, c.unit) for c in instrument.channels),
         responses=cfg.responses,
-        flags=tuple(instrument.flag_names) + ENGINE_FLAGS,
+        flags=tuple(instrument.flag_names) + ENGINE_FLAGS + ((LEVEL_FLAG,) if levelled else ()),
         harmonics=cfg.integration.harmonics,
         excitation_channel=cfg.excitation_channel,
         excitation_unit=out.unit,
-        extra=REPEATS_EXTRA if getattr(instrument, "repeat_flags", ()) else ())
+        extra=(REPEATS_EXTRA if getattr(instrument, "repeat_flags", ()) else ())
+        + (LEVEL_EXTRA if levelled else ())
+        + (PLACEMENT_EXTRA if cfg.resolution.auto else ()))
 
 
 #: the per-point count of repetitions (instruments with repeat flags; see the scheduler)

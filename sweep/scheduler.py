@@ -28,10 +28,11 @@ absent on the simulators):
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
@@ -41,8 +42,11 @@ from sinelab.instruments.base import Instrument
 
 from sinelab.sweep import steady
 from sinelab.sweep.demod import Demodulator, combine
+from sinelab.sweep.level import (LEVEL_FLAG, LevelController, amplitude_cap,
+                                 transition_blocks, transition_envelope)
 from sinelab.sweep.noise_floor import NoiseFloor
 from sinelab.sweep.plan import PointPlan, SweepPlan, floor_samples, ramp_blocks_for
+from sinelab.sweep.resolution import Placement, check_resolution
 from sinelab.sweep.uncertainty import point_uncertainty, residual_uncertainty
 
 
@@ -84,6 +88,9 @@ class RunStats:
     repeats: int = 0
     #: noise floors recorded again after a stream fault
     floor_repeats: int = 0
+    #: auto resolution: intervals (or steps) still changing by more than the limits (at
+    #: min_step_ratio, a jump, or max_points reached; see sinelab.sweep.resolution)
+    unresolved: int = 0
     sweeps: list[str] = field(default_factory=list)
 
     @property
@@ -117,8 +124,30 @@ def check_plans(instrument: Instrument, plans: Sequence[SweepPlan],
                 f"excitation.amplitude = {amp:g} {out.unit}: exceeds the full scale "
                 f"{out.full_scale:g} {out.unit} of output {out.name!r}"
             )
+        if plan.level is not None:
+            _check_level(plan, out, names, instrument.kind)
+        check_resolution(plan)
     for r in responses:
         r.check_channels(names)
+
+
+def _check_level(plan: SweepPlan, out, names, kind: str) -> None:
+    """A levelled plan's channel, cap and starting amplitude against the instrument."""
+    level = plan.level
+    if level.channel not in names:
+        raise ConfigError(
+            f"excitation.level.channel = {level.channel!r}: not a recorded channel of "
+            f"{kind}; channels: " + ", ".join(repr(n) for n in names))
+    if math.isfinite(level.max_amplitude) and level.max_amplitude > out.full_scale:
+        raise ConfigError(
+            f"excitation.level.max_amplitude = {level.max_amplitude:g} {out.unit}: exceeds "
+            f"the full scale {out.full_scale:g} {out.unit} of output {out.name!r}")
+    amp = max(p.amplitude for p in plan.points)
+    if amp > level.max_amplitude:
+        raise ConfigError(
+            f"excitation.amplitude = {amp:g} {out.unit}: exceeds excitation.level."
+            f"max_amplitude = {level.max_amplitude:g} {out.unit} (a levelled sweep starts "
+            "from the amplitude and never drives above max_amplitude)")
 
 
 class Engine:
@@ -152,6 +181,11 @@ class Engine:
         #: a nonlinear instrument's noise under the excitation may exceed its floor (a
         #: linear one's is its floor's: ``instrument.linear``, absent on hardware)
         self.noise_grows = not bool(getattr(instrument, "linear", False))
+        #: source auto level: the amplitudes of levelled sweeps (created at their first
+        #: point); and the amplitude the excitation is at, set by the point measured or
+        #: being measured (None before the first; a ramp-out must start from it)
+        self.level: LevelController | None = None
+        self.held_amplitude: float | None = None
 
     # -- instrument access -------------------------------------------------------------
     def _play(self, output: str, block: np.ndarray):
@@ -359,16 +393,89 @@ class Engine:
                        failing=int(np.flatnonzero(bad)[0]))
 
     def _measure_valid(self, plan: SweepPlan, p: PointPlan) -> FRFPoint:
-        """:meth:`measure_point`, again while a repeat flag invalidates the record."""
-        point = self.measure_point(plan, p)
+        """:meth:`measure_point`, again while a repeat flag invalidates the record; a
+        levelled plan's point through :meth:`measure_levelled`."""
+        if plan.level is not None:
+            return self.measure_levelled(plan, p)
+        self.held_amplitude = p.amplitude
+        point, repeats = self._measure_repeating(plan, p)
         if not self.repeat_flags:
             return point
+        return replace(point, extra={**point.extra, "repeats": repeats})
+
+    def _measure_repeating(self, plan: SweepPlan, p: PointPlan) -> tuple[FRFPoint, int]:
+        """:meth:`measure_point`, again while a repeat flag invalidates the record (up to
+        :data:`MAX_REPEATS` times); the point and the number of repeats."""
+        point = self.measure_point(plan, p)
         repeats = 0
+        if not self.repeat_flags:
+            return point, repeats
         while repeats < MAX_REPEATS and any(point.flags.get(f) for f in self.repeat_flags):
             repeats += 1
             self.stats.repeats += 1
             point = self.measure_point(plan, p)
-        return replace(point, extra={**point.extra, "repeats": repeats})
+        return point, repeats
+
+    def measure_levelled(self, plan: SweepPlan, p: PointPlan) -> FRFPoint:
+        """One point of a levelled plan (source auto level, :mod:`sinelab.sweep.level`).
+
+        The point is measured (settled and checked as :meth:`measure_point` does) at the
+        amplitude the controller starts from; while ``plan.level.channel``'s fundamental
+        misses the target by more than the tolerance, the amplitude changes smoothly
+        (:meth:`transition`) to the controller's next one and the point is measured again,
+        with fresh settling. The last measurement is returned, at the amplitude it used,
+        flagged ``level_unreached`` when the target was out of reach under the cap or not
+        reached in ``max_iterations`` adjustments; ``extra`` holds the adjustments
+        (``level_iterations``) and the excitation time before that measurement
+        (``level_s``).
+        """
+        level = plan.level
+        if self.level is None or self.level.level != level:
+            out = next(o for o in self.instrument.outputs if o.name == plan.excitation_channel)
+            self.level = LevelController(level, amplitude_cap(level, out.full_scale))
+        ctl = self.level
+        start_s = self.stats.signal_s
+        a = ctl.start(p.amplitude, p.frequency_hz)
+        self.transition(plan, p, a if self.held_amplitude is None else self.held_amplitude, a)
+        tried: list[tuple[float, float]] = []
+        repeats = 0
+        while True:
+            final_s = self.stats.signal_s
+            point, r = self._measure_repeating(plan, replace(p, amplitude=a))
+            repeats += r
+            m = float(abs(point.phasor[level.channel][0]))
+            tried.append((a, m))
+            if ctl.reached(m):
+                unreached = False
+                break
+            nxt = ctl.next(tried) if len(tried) <= level.max_iterations else None
+            if nxt is None:
+                unreached = True
+                break
+            self.transition(plan, p, a, nxt)
+            a = nxt
+        ctl.learn(a, m, p.frequency_hz)
+        extra = {**point.extra, "level_iterations": len(tried) - 1,
+                 "level_s": final_s - start_s}
+        if self.repeat_flags:
+            extra["repeats"] = repeats
+        return replace(point, flags={**point.flags, LEVEL_FLAG: unreached}, extra=extra)
+
+    def transition(self, plan: SweepPlan, p: PointPlan, a_from: float, a_to: float) -> None:
+        """Change the excitation amplitude from ``a_from`` to ``a_to`` at ``p``'s
+        frequency: a raised cosine over whole blocks covering
+        :data:`~sinelab.sweep.level.TRANSITION_PERIODS`, phase-continuous (nothing when
+        the two agree to 1e-12)."""
+        if abs(a_to - a_from) <= 1e-12 * max(abs(a_from), abs(a_to)):
+            self.held_amplitude = a_to
+            return
+        dem = Demodulator(p.frequency_hz, self.instrument.sample_rate_hz, p.block_samples, 1)
+        blocks = transition_blocks(p.periods_per_block)
+        phases = (self.theta + dem.step * np.arange(blocks)) % (2.0 * np.pi)
+        env = transition_envelope(a_from, a_to, blocks * p.block_samples)
+        self._play(plan.excitation_channel, dem.excitation_blocks(1.0, phases) * env)
+        self.theta = (self.theta + dem.step * blocks) % (2.0 * np.pi)
+        self.held_amplitude = a_to
 
     def record_floor(self, plan: SweepPlan, samples: int) -> NoiseFloor | None:
         """Record every channel with the excitation at zero for ``samples`` samples (in
@@ -399,13 +506,19 @@ class Engine:
         return NoiseFloor(np.concatenate(parts, axis=1), fs, self.channels)
 
     # -- whole runs ----------------------------------------------------------------------
-    def run(self, plans: Sequence[SweepPlan], sink: Sink) -> RunStats:
+    def run(self, plans: Sequence[SweepPlan], sink: Sink,
+            prior: Mapping[str, Sequence[FRFPoint]] | None = None) -> RunStats:
         """Measure every plan in order on the running instrument, feeding ``sink``.
 
         The first plan's first point is preceded by the ramp-in, the last plan's last point
         followed by the ramp-out. On any exception (Ctrl-C included) the current sweep is
         ended with status ``"partial"``, the excitation ramped to zero, and the exception
         re-raised; every completed point has already reached the sink.
+
+        ``prior`` maps a plan's name to the points measured before in a sweep being
+        resumed (in measured order): its placement goes on after them
+        (:class:`sinelab.sweep.resolution.Placement`; an auto-resolution plan needs
+        them to place its next points, a fixed one starts at its point ``len``).
         """
         t_start = time.perf_counter()
         plans = [p for p in plans if p.points]
@@ -421,11 +534,15 @@ class Engine:
                         self.floor = self.record_floor(plan, floor_n)
                     if self.floor is not None and hasattr(sink, "noise_floor"):
                         sink.noise_floor(plan, self.floor.summary())
-                    for k, p in enumerate(plan.points):
+                    # the plan's points; under auto resolution each decided from the
+                    # points measured before it (sinelab.sweep.resolution)
+                    placement = Placement(plan, self.responses,
+                                          (prior or {}).get(plan.name, ()))
+                    for k, p in enumerate(placement):
                         last_point = (plan, p)  # before the ramp-in: a failure there ramps out too
                         if i == 0 and k == 0:
                             self._ramp(plan, p, rising=True)
-                        point = self._measure_valid(plan, p)
+                        point = placement.measured(p, self._measure_valid(plan, p))
                         sink.point(plan, point)
                         self.stats.points += 1
                         self.stats.unsettled += not point.settled
@@ -439,13 +556,18 @@ class Engine:
                                                                point.transient)
                         if self.progress is not None:
                             self.progress(plan, p, k + 1, self.stats.signal_s)
+                    self.stats.unresolved += placement.unresolved
                     status = "complete"
                 finally:
                     sink.end(plan, status)
         finally:
             if last_point is not None:
                 try:
-                    self._ramp(*last_point, rising=False)
+                    plan_, p_ = last_point
+                    if self.held_amplitude is not None and self.held_amplitude != p_.amplitude:
+                        # a levelled point ends at the amplitude it found: ramp from there
+                        p_ = replace(p_, amplitude=self.held_amplitude)
+                    self._ramp(plan_, p_, rising=False)
                 except BaseException:  # never mask the original error by a failed ramp
                     pass
             self.stats.wall_s += time.perf_counter() - t_start

@@ -18,13 +18,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from sinelab.data.errors import ConfigError
 from sinelab.data.frf import FRFPoint
 from sinelab.instruments.base import require_loop
 
-from sinelab.identify.df.describing import (check_linear_model, follow_branch, linearise,
+from sinelab.identify.df.describing import (GRID_PER_DECADE, LinearisedLoop,
+                                            check_linear_model, follow_branch, linearise,
                                             predict_responses, solve, zero_nonlinearity_loop)
 
 PREDICTION_EXTRA = (("nl_amplitude", "f8", ""), ("solutions", "i8", "1"))
+#: the roots of a levelled prediction are searched this many decades either side of the
+#: target (see :func:`levelled_excitation`)
+LEVEL_DECADES = 12.0
 
 
 def _zero_df(a):
@@ -37,7 +42,11 @@ def predict_plan(instrument, plan, responses, *, model: str = "discrete"):
     ``plan`` needs ``frequency_hz``, ``amplitude``, ``excitation_channel`` and
     ``integration.harmonics`` (a :class:`sinelab.sweep.plan.SweepPlan`, or the same read
     from a measured sweep); ``model`` is one of
-    :data:`~sinelab.identify.df.describing.LINEAR_MODELS`."""
+    :data:`~sinelab.identify.df.describing.LINEAR_MODELS`. A levelled plan (``plan.level``
+    not None, with ``channel`` and ``target``, ``max_amplitude``: source auto level) is
+    predicted at the excitation that holds that channel's fundamental at the target
+    (:func:`levelled_excitation`), capped as the measurement caps it (:func:`level_cap`);
+    its points' ``amplitude`` is that excitation."""
     loop, program = require_loop(instrument)
     f = plan.frequency_hz
     amps = plan.amplitude
@@ -48,9 +57,16 @@ def predict_plan(instrument, plan, responses, *, model: str = "discrete"):
     else:
         lin = linearise(loop, program, f, excitation=exc, model=model)
         nl = loop.nonlinearity.nonlinearity
+    level = getattr(plan, "level", None)
+    if level is not None:
+        # source auto level: the excitation that holds the channel at the target
+        signal = level_signal(program, level.channel)
+        want, nl_want = levelled_excitation(lin, nl, signal, level.target)
+        amps = levelled_amplitudes(want, level_cap(instrument, exc, level), amps)
     # each point has its own amplitude: solve row by row on the diagonal
     sol = solve(lin, nl, amps, per_row=True)
-    pick = follow_branch(sol)
+    pick = (follow_branch(sol) if level is None
+            else _follow_level(sol, nl_want, ~(amps == want)))
     rows = np.arange(f.size)
     a = sol.amplitude[rows, 0, pick]
     gain = sol.gain[rows, 0, pick]
@@ -75,6 +91,145 @@ def predict_plan(instrument, plan, responses, *, model: str = "discrete"):
             settled=True, transient=0.0, settle_s=0.0, integration_s=0.0, settle_blocks=0,
             flags={}, extra={"nl_amplitude": float(a[k]), "solutions": int(count[k])}))
     return points, sol
+
+
+def level_signal(program, channel: str) -> str:
+    """The loop signal a recorded ``channel`` is (a levelled plan's
+    ``plan.level.channel``); a ConfigError naming ``excitation.level.channel`` when the
+    instrument does not record it."""
+    record = dict(program.record)
+    if channel not in record:
+        raise ConfigError(f"excitation.level.channel = {channel!r}: not a recorded channel; "
+                          "channels: " + ", ".join(repr(c) for c in record))
+    return record[channel]
+
+
+def level_cap(instrument, excitation: str, level) -> float:
+    """The largest excitation a levelled plan may play: ``level.max_amplitude`` or the
+    full scale of the instrument's output ``excitation``, whichever is smaller."""
+    out = next((o for o in instrument.outputs if o.name == excitation), None)
+    full = out.full_scale if out is not None else np.inf
+    return float(min(level.max_amplitude, full))
+
+
+def levelled_excitation(lin: LinearisedLoop, nonlinearity, signal: str, target: float, *,
+                        decades: float = LEVEL_DECADES, grid_per_decade: int = GRID_PER_DECADE):
+    """Per frequency, the excitation amplitude whose DF solution has ``|signal| =
+    target``, following one branch.
+
+    With the nonlinearity's input amplitude ``a`` as the unknown, the DF solution has
+    ``N = N(a)``, the excitation ``A = a / |X(N)|`` (``X``: the input's phasor per unit
+    excitation) and ``|signal| = a |P(N)| / |X(N)|`` (``P``: the signal's phasor per unit
+    excitation), so ``a |P| / |X| = target`` is one equation in ``a``: its roots are
+    bracketed on a logarithmic grid (``decades`` either side of ``target``,
+    ``grid_per_decade``) and refined by bisection in ``log a`` to the last bit. When ``signal`` is
+    the nonlinearity's input, ``a = target`` directly. Where there are several roots, the
+    first frequency takes the smallest ``a`` and every next one the root closest in
+    ``log a`` to its predecessor's (as :func:`~sinelab.identify.df.describing.follow_branch`
+    does).
+
+    Parameters
+    ----------
+    lin : LinearisedLoop
+    nonlinearity : Nonlinearity or callable
+        As :func:`~sinelab.identify.df.describing.solve` takes it.
+    signal : str
+        A loop signal (see :func:`level_signal`).
+    target : float
+        The peak amplitude of ``signal``'s fundamental, its unit (> 0).
+
+    Returns
+    -------
+    excitation : ndarray, shape (F,)
+        The excitation amplitude per frequency (NaN where no root was found).
+    nl_amplitude : ndarray, shape (F,)
+        The nonlinearity input's amplitude there.
+    """
+    if not (np.isfinite(target) and target > 0):
+        raise ConfigError(f"target = {target!r}: must be a number > 0")
+    df = (nonlinearity if callable(nonlinearity) and not hasattr(
+        nonlinearity, "describing_function") else nonlinearity.describing_function)
+    j = lin.index(signal)
+    t0, g = lin.t0, lin.g
+    s0j, swj = lin.s0[:, j], lin.sw[:, j]
+    n_f = t0.size
+
+    def ratios(a, rows):
+        """|X| and |P| / |X| per unit excitation at input amplitudes ``a`` (rows, E)."""
+        n = np.asarray(df(a), dtype=complex)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = t0[rows][:, None] / (1.0 - n * g[rows][:, None])
+            p = s0j[rows][:, None] + swj[rows][:, None] * n * x
+            return np.abs(x), np.abs(p) / np.abs(x)
+
+    if signal == lin.nl_input:
+        a_pick = np.full(n_f, float(target))
+    else:
+        grid = target * np.logspace(-decades, decades, int(2 * decades * grid_per_decade) + 1)
+        rows = np.arange(n_f)
+        _, r = ratios(np.broadcast_to(grid, (n_f, grid.size)), rows)
+        fval = grid[None, :] * r - target
+        sign = np.signbit(fval)
+        cross = (sign[:, :-1] != sign[:, 1:]) & np.isfinite(fval[:, :-1]) & np.isfinite(
+            fval[:, 1:])
+        # bisection in log a, vectorised over the brackets: 60 halvings of a grid step
+        # reach the last bit
+        ks, es = np.nonzero(cross)
+        u_lo, u_hi = np.log(grid[es]), np.log(grid[es + 1])
+        neg_lo = sign[ks, es]
+        for _ in range(60):
+            u_mid = 0.5 * (u_lo + u_hi)
+            a_mid = np.exp(u_mid)
+            f_mid = a_mid * ratios(a_mid[:, None], ks)[1][:, 0] - target
+            same = np.signbit(f_mid) == neg_lo
+            u_lo, u_hi = np.where(same, u_mid, u_lo), np.where(same, u_hi, u_mid)
+        roots: list[list[float]] = [[] for _ in range(n_f)]
+        for k, u in zip(ks, 0.5 * (u_lo + u_hi)):
+            roots[k].append(float(np.exp(u)))
+        a_pick = np.full(n_f, np.nan)
+        prev = None
+        for k in range(n_f):
+            if not roots[k]:
+                continue
+            cand = np.array(roots[k])
+            a_pick[k] = cand.min() if prev is None else cand[
+                np.argmin(np.abs(np.log(cand) - np.log(prev)))]
+            prev = a_pick[k]
+    x_abs = ratios(np.nan_to_num(a_pick, nan=1.0)[:, None] * np.ones((n_f, 1)),
+                   np.arange(n_f))[0][:, 0]
+    excitation = np.where(np.isfinite(a_pick), a_pick / x_abs, np.nan)
+    return excitation, a_pick
+
+
+def levelled_amplitudes(want, cap: float, planned) -> np.ndarray:
+    """The excitation a levelled prediction uses per point: the solved ``want``, but never
+    above ``cap``; where no excitation reaches the target (NaN), the cap, or the
+    ``planned`` amplitude when there is no cap (as the measurement: stored at the largest
+    amplitude allowed)."""
+    want = np.asarray(want, dtype=float)
+    fallback = np.full(want.shape, cap) if np.isfinite(cap) else np.asarray(planned, float)
+    return np.where(np.isfinite(want), np.minimum(want, cap), fallback)
+
+
+def _follow_level(sol, nl_want, capped) -> np.ndarray:
+    """The DF solution per point of a levelled plan: the one at the levelled input
+    amplitude ``nl_want`` (closest in log), or, where the excitation was capped
+    (``capped``), the one closest to the previous point's."""
+    f = sol.frequency_hz.size
+    pick = np.zeros(f, dtype=np.int64)
+    prev = None
+    for k in range(f):
+        a = sol.amplitude[k, 0]
+        valid = np.flatnonzero(np.isfinite(a))
+        if valid.size == 0:
+            pick[k] = -1
+            continue
+        ref = prev if capped[k] or not np.isfinite(nl_want[k]) else nl_want[k]
+        j = valid[0] if ref is None else valid[np.argmin(np.abs(np.log(a[valid])
+                                                              - np.log(ref)))]
+        pick[k] = j
+        prev = a[j]
+    return pick
 
 
 class PlanPredictor:

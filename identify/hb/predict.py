@@ -64,7 +64,8 @@ import numpy as np
 from sinelab.data.frf import FRFPoint
 
 from sinelab.identify.df.describing import LinearisedLoop, check_linear_model, solve
-from sinelab.identify.df.predict import PREDICTION_EXTRA
+from sinelab.identify.df.predict import (PREDICTION_EXTRA, level_cap, level_signal,
+                                         levelled_amplitudes, levelled_excitation)
 from sinelab.identify.hb.system import HBSolution, HBSystem, check_harmonics
 
 #: per-point diagnostics of an HB prediction: the DF layout, the HB residual and iterations
@@ -90,6 +91,13 @@ def predict_plan_hb(instrument, plan, responses, *, harmonics: int, model="discr
     iteration fails from there is retried from every DF solution (the closest converged
     one to the previous point is kept). ``diagnostics``: ``nl_amplitude`` is ``|X_1|``,
     ``solutions`` the number of DF solutions there, ``hb_residual`` and ``hb_iterations``.
+
+    A levelled plan (``plan.level`` not None, with ``channel``, ``target`` and
+    ``max_amplitude``: source auto level) is solved at the excitation where the HB
+    fundamental of that channel is at the target within :data:`LEVEL_TOLERANCE`: a
+    secant iteration on the excitation from the DF's levelled one
+    (:func:`~sinelab.identify.df.predict.levelled_excitation`), never above the cap
+    (:func:`~sinelab.identify.df.predict.level_cap`); each point's ``amplitude`` is it.
     """
     system = HBSystem.from_instrument(instrument, excitation=plan.excitation_channel,
                                       harmonics=harmonics, model=model, samples=samples)
@@ -101,6 +109,13 @@ def predict_plan_hb(instrument, plan, responses, *, harmonics: int, model="discr
                          s0=np.array([e.s0[1] for e in prepared]),
                          sw=np.array([e.sw[1] for e in prepared]), nl_input=system.nl_input,
                          nl_output=system.nl_output, model=model)
+    level = getattr(plan, "level", None)
+    if level is not None:
+        # source auto level: start from the DF's levelled excitation
+        signal = level_signal(program, level.channel)
+        want, _ = levelled_excitation(lin, system.df_function(), signal, level.target)
+        cap = level_cap(instrument, plan.excitation_channel, level)
+        amps = levelled_amplitudes(want, cap, amps)
     df_count = solve(lin, system.df_function(), amps, per_row=True).count[:, 0]
     record = dict(program.record)
     fs = program.sample_rate_hz
@@ -109,19 +124,74 @@ def predict_plan_hb(instrument, plan, responses, *, harmonics: int, model="discr
     points = []
     prev = None
     for k in range(f.size):
-        start = system.df_start(f[k], amps[k]) if prev is None else prev
-        sol = system.solve(f[k], amps[k], start=start)
-        if not sol.converged:
-            ref = start if prev is None else prev
-            tried = [system.solve(f[k], amps[k], start=y0)
-                     for y0 in system.df_solutions(f[k], amps[k])]
-            tried = [s for s in tried if s.converged]
-            if tried:
-                sol = min(tried, key=lambda s: np.linalg.norm(system.pack(s.x) - ref))
+        if level is None:
+            sol = _solve_point(system, f[k], amps[k], prev)
+        else:
+            sol = _solve_levelled(system, f[k], amps[k], prev, signal, level.target, cap)
+            if sol.amplitude != amps[k]:
+                df_count[k] = solve(_lin_row(lin, k), system.df_function(),
+                                    [sol.amplitude], per_row=True).count[0, 0]
         prev = system.pack(sol.x)
         sols.append(sol)
         points.append(_frf_point(k, sol, df_count[k], responses, record, fs, orders))
     return points, sols
+
+
+def _solve_point(system: HBSystem, f: float, amplitude: float, prev) -> HBSolution:
+    """The HB solution at one point, from the previous point's (packed ``prev``; the
+    smallest DF solution at the first point); retried from every DF solution when Newton
+    fails from there, keeping the converged one closest to the start."""
+    start = system.df_start(f, amplitude) if prev is None else prev
+    sol = system.solve(f, amplitude, start=start)
+    if not sol.converged:
+        tried = [system.solve(f, amplitude, start=y0)
+                 for y0 in system.df_solutions(f, amplitude)]
+        tried = [s for s in tried if s.converged]
+        if tried:
+            sol = min(tried, key=lambda s: np.linalg.norm(system.pack(s.x) - start))
+    return sol
+
+
+#: a levelled HB prediction holds the channel within this of the target (relative)
+LEVEL_TOLERANCE = 1e-9
+#: most secant steps on the excitation per point
+LEVEL_ITERATIONS = 50
+
+
+def _solve_levelled(system: HBSystem, f: float, amplitude: float, prev, signal: str,
+                    target: float, cap: float) -> HBSolution:
+    """The HB solution at the excitation where ``|signal|``'s fundamental is ``target``
+    within :data:`LEVEL_TOLERANCE`: a secant iteration on ``log |signal|`` against ``log
+    amplitude`` from ``amplitude`` (the DF's), each solve started from the last; never
+    above ``cap`` (the solution at the cap when the target is beyond it)."""
+    sol = _solve_point(system, f, amplitude, prev)
+    a0, m0 = amplitude, abs(sol.signals[signal][1])
+    a1 = None
+    for _ in range(LEVEL_ITERATIONS):
+        if not (m0 > 0 and sol.converged) or abs(m0 / target - 1.0) <= LEVEL_TOLERANCE:
+            break
+        if a1 is None:
+            slope = 1.0
+        else:
+            slope = (np.log(m0) - np.log(m1)) / (np.log(a0) - np.log(a1))
+            if not (np.isfinite(slope) and slope > 0):
+                slope = 1.0
+        a_new = float(min(a0 * np.exp((np.log(target) - np.log(m0)) / slope), cap))
+        if a_new == a0:         # at the cap, below the target
+            break
+        nxt = _solve_point(system, f, a_new, system.pack(sol.x))
+        if not nxt.converged:
+            break
+        a1, m1 = a0, m0
+        sol, a0, m0 = nxt, a_new, abs(nxt.signals[signal][1])
+    return sol
+
+
+def _lin_row(lin: LinearisedLoop, k: int) -> LinearisedLoop:
+    """Row ``k`` (one frequency) of a linearised loop."""
+    return LinearisedLoop(frequency_hz=lin.frequency_hz[k:k + 1], signals=lin.signals,
+                          s0=lin.s0[k:k + 1], sw=lin.sw[k:k + 1], nl_input=lin.nl_input,
+                          nl_output=lin.nl_output, model=lin.model)
 
 
 def _frf_point(k, sol: HBSolution, count, responses, record, fs, orders) -> FRFPoint:

@@ -1,7 +1,8 @@
 """matplotlib helpers that the report's drawing modules share (a private module of the
-subpackage: only :mod:`sinelab.identify.report.plots` and
-:mod:`sinelab.identify.report.figures` import it): the non-interactive backend, the phase
-axis's ticks, SI prefixes for a channel's axis. matplotlib is imported lazily.
+subpackage: only :mod:`sinelab.identify.report.plots`,
+:mod:`sinelab.identify.report.figures` and, for the SI prefixes of a levelled sweep's
+label, :mod:`sinelab.identify.report.build` import it): the non-interactive backend, the
+phase axis's ticks, SI prefixes for a channel's axis. matplotlib is imported lazily.
 """
 
 from __future__ import annotations

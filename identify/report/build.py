@@ -34,6 +34,7 @@ from sinelab.data.errors import ConfigError, StoreError
 from sinelab.data.store import PREDICTION_SUFFIX
 
 from sinelab.identify.compare import DF_THD_MAX, Comparison, compare
+from sinelab.identify.report._drawing import si_scale
 from sinelab.identify.df.measured import MeasuredDF, measured_df
 from sinelab.identify.fit.curves import FIT_SUFFIX
 from sinelab.identify.stability import (CircleCriterion, Margins, circle_criterion,
@@ -293,9 +294,23 @@ def _margins(ds) -> Margins | None:
 def _label(ds) -> str:
     v = ds.metadata.get("variant")
     if not v:
-        return ds.name
+        return ds.name + _level_label(ds)
     direction = ds.metadata.get("direction", "")
-    return f"{v}-{direction}" if ds.name.endswith(("-up", "-down")) and direction else str(v)
+    label = f"{v}-{direction}" if ds.name.endswith(("-up", "-down")) and direction else str(v)
+    return label + _level_label(ds)
+
+
+def _level_label(ds) -> str:
+    """`` (|e| = 40 nm)`` for a levelled sweep (``[excitation.level]`` in its config: source
+    auto level), else ``""``."""
+    try:
+        level = json.loads(ds.metadata.get("config_json") or "{}")["excitation"]["level"]
+        channel, target = str(level["channel"]), float(level["target"])
+    except (KeyError, TypeError, ValueError):
+        return ""
+    unit = ds.channels[channel].unit if channel in ds.channels else ""
+    factor, unit = si_scale(unit, target)
+    return f" (|{channel}| = {target * factor:.3g} {unit})".replace(" )", ")")
 
 
 def _curve(ds, predicted, source: str, *, thd_max: float, bands_hz, others=()) -> Curve:
@@ -401,7 +416,8 @@ def build_report(paths: str | Path | Sequence[str | Path], *, title: str | None 
                 if ds.name in sweeps:
                     raise StoreError(f"{p}: sweep {ds.name!r} is also in {sweeps[ds.name][1]}; "
                                      "sweep names must be unique across the inputs")
-                sweeps[ds.name] = (ds, str(p))
+                # in frequency order (an auto-resolution sweep is stored as measured)
+                sweeps[ds.name] = (ds.by_frequency(), str(p))
             names_d = dropout_names(s.file)
             names_s = simulation_names(s.file)
             info = _campaign_info(s.file, str(p))

@@ -362,6 +362,9 @@ def test_sigkill_torture_resumes_exactly_slow(reference, tmp_path):
         if fired:
             proc.kill()
         _, err = proc.communicate(timeout=60)
+        if fired and proc.returncode == 0:
+            # it exited between the poll and the kill: it finished before the kill
+            fired = False
         if not fired:
             # it finished before the kill: fine, the next run resumes a complete campaign
             assert proc.returncode == 0, err.decode()
