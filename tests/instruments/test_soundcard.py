@@ -222,3 +222,55 @@ def test_a_rate_the_server_does_not_run_is_refused(dut):
 
     with pytest.raises(InstrumentError, match="44100 Hz duplex stream"):
         open_card(sample_rate_hz=44100.0)
+
+
+def test_auto_resolution_and_auto_level_on_the_card(dut):
+    """Both self-steering features through the real sound card (the engine is the same):
+    a coarse grid of 8 points 100 Hz..8 kHz across the DUT's 1 kHz resonance, auto
+    resolution at 1 dB / 10 deg, and the DUT's output y held at 0.05 FS (a device kept at
+    a set level), the source capped at 0.5 FS. Truth: freqz of the DUT's filter.
+    Every point: H within 1e-3 dB / 0.01 deg, |y| within the 1 % tolerance or flagged
+    level_unreached at the cap; between neighbouring points the true response changes by
+    at most 2x the limits; the resonance's peak within 0.25 dB of freqz's."""
+    from sinelab.sweep.plan import Level, Resolution
+
+    plans = make_plans(name="dut", sample_rate_hz=RATE, excitation_channel="out",
+                       frequency_hz=frequency_grid(start_hz=100.0, stop_hz=8000.0, points=8),
+                       amplitude=0.05,
+                       settling=Settling(mode="adaptive", periods=10, min_s=0.03,
+                                         tolerance=1e-5, max_s=1.0),
+                       integration=Integration(periods=20, min_s=0.02, harmonics=3),
+                       resolution=Resolution(mode="auto", max_step_db=1.0, max_step_deg=10.0,
+                                             max_points=200),
+                       level=Level(channel="y", target=0.05, tolerance=0.01,
+                                   max_amplitude=0.5))
+    sink = ListSink()
+    with open_card() as inst:
+        Engine(inst, (ResponseSpec("H", "y/ref"),)).run(plans, sink)
+    pts = sink.points["dut"]
+    assert len(pts) > 8 and any(p.extra.get("placement") == "inserted" for p in pts)
+    amps = np.array([p.amplitude for p in pts])
+    assert amps.max() / amps.min() > 2          # the source did follow the device's gain
+    print(f"\ncard: {len(pts)} points, source {amps.min():.4g}..{amps.max():.4g} FS, "
+          f"{sum(bool(p.flags.get('level_unreached')) for p in pts)} at the cap")
+    f = np.array([p.frequency_hz for p in pts])
+    h = np.array([p.response["H"] for p in pts])
+    r = h / truth(dut, f)
+    assert np.abs(20 * np.log10(np.abs(r))).max() < 1e-3
+    assert np.abs(np.degrees(np.angle(r))).max() < 0.01
+    for p in pts:
+        assert p.amplitude <= 0.5 + 1e-12
+        level = abs(p.phasor["y"][0])
+        if p.flags.get("level_unreached"):
+            assert p.amplitude == pytest.approx(0.5) and level < 0.05
+        else:
+            assert abs(level / 0.05 - 1) <= 0.01
+    dense = np.geomspace(100.0, 8000.0, 20_000)
+    t = truth(dut, dense)
+    db, deg = 20 * np.log10(np.abs(t)), np.degrees(np.unwrap(np.angle(t)))
+    fs = np.sort(f)
+    for lo, hi in zip(fs[:-1], fs[1:]):
+        sel = (dense >= lo) & (dense <= hi)
+        if sel.sum() > 1:
+            assert np.ptp(db[sel]) <= 2.0 + 1e-9 and np.ptp(deg[sel]) <= 20.0 + 1e-9
+    assert 20 * np.log10(np.abs(h).max()) >= db.max() - 0.25
