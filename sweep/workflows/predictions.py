@@ -22,7 +22,7 @@ import numpy as np
 
 from sinelab.data.errors import ConfigError
 
-__all__ = ["margins_table", "run_predictions"]
+__all__ = ["margins_table", "placed_plan", "run_predictions"]
 
 
 def run_predictions(cfg, output, *, model: str = "discrete", append: bool = False,
@@ -98,6 +98,7 @@ def run_predictions(cfg, output, *, model: str = "discrete", append: bool = Fals
         layout = layout_for(inst, cfg)
         layout = replace(layout, flags=(), extra=tuple(predictor.extra))
         names = [p.name + suffix for p in plans]
+        plans = [placed_plan(inst, p, cfg.responses, predictor) for p in plans]
         results = [predictor(inst, p, cfg.responses) for p in plans]
         if output.exists() and not (append or overwrite):
             raise StoreError(f"output = {str(output)!r}: exists; use append=True to add sweeps "
@@ -174,3 +175,32 @@ def margins_table(cfg, alphas, *, model: str = "continuous", response: str = "OL
             ol = predict_responses(lin, np.full(f.size, float(a)), [spec])[spec.name]
             rows.append(margins(f, ol))
         return rows, circle_criterion(f, -lin.g)
+
+
+def placed_plan(instrument, plan, responses, predictor):
+    """An auto-resolution plan with its points placed on the prediction itself, as a
+    measurement would place them on what it measures (:func:`sinelab.sweep.resolution.place`
+    with each response predicted point by point), then in the sweep's direction so that
+    the prediction follows its branch from point to point; any other plan unchanged.
+    Without this an auto plan would be predicted on its coarse grid only, which a report
+    interpolates across the peaks the measurement resolved."""
+    from dataclasses import replace
+
+    from sinelab.sweep.resolution import place
+
+    if not plan.resolution.auto or not plan.points:
+        return plan
+
+    def evaluate(frequency_hz):
+        one = replace(plan, points=(plan.point_at(frequency_hz, 0, "grid"),))
+        point = predictor(instrument, one, responses)[0]
+        value = np.array([point.response[r.name] for r in responses], dtype=complex)
+        return value, np.zeros(len(responses))
+
+    grid = [p.frequency_hz for p in plan.points]
+    freqs, marks = place(grid, plan.resolution, evaluate, plan.direction)
+    order = np.argsort(freqs)
+    if plan.direction == "down":
+        order = order[::-1]
+    points = tuple(plan.point_at(float(freqs[i]), k, marks[i]) for k, i in enumerate(order))
+    return replace(plan, points=points)

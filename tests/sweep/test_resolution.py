@@ -692,3 +692,30 @@ def test_an_interrupted_auto_campaign_resumes_as_the_uninterrupted_one(tmp_path,
             assert np.ptp(ph[sel]) <= 2 * 20.0 + 1e-9
     peak = 20 * np.log10(np.max(np.abs(h_got)))
     assert peak >= db.max() - 0.25
+
+
+def test_the_prediction_of_an_auto_config_resolves_what_the_measurement_does(tmp_path):
+    """`sweep predict` of resonance-auto.toml places its points on the predicted responses
+    as the measurement places them on the measured ones (then in the sweep's direction):
+    more points than the 60 of the grid, ascending, every interval within 2 x the limits
+    of the exact ZOH response and the peak within 0.25 dB of it; on the grid alone the
+    predicted peak is > 10 dB low."""
+    from click.testing import CliRunner
+
+    from sinelab.data import shipped_path
+    from sinelab.sweep.cli.app import main
+
+    cfg = load_config(shipped_path("examples/resonance-auto.toml"))
+    out = tmp_path / "pred.h5"
+    r = CliRunner().invoke(main, ["predict", str(shipped_path("examples/resonance-auto.toml")),
+                                  "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    ds = read_sweep(out)
+    f = ds.frequency_hz
+    assert f.size > 60 and np.all(np.diff(f) > 0)
+    d = resonance_truth()
+    bad, _, peaks, ratio = judge(d, f, grid=cfg.frequency_hz, min_ratio=1.001)
+    assert bad == 0 and max(peaks) <= 0.25 and ratio <= 2.0, (bad, peaks, ratio)
+    assert d.db.max() - 20 * np.log10(np.abs(d.at(cfg.frequency_hz))).max() > 10
+    h = ds.response("H").value
+    assert np.max(np.abs(h - d.at(f)) / np.abs(d.at(f))) < 1e-6     # the exact response
