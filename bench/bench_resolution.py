@@ -56,26 +56,8 @@ def resolution(monotonic, min_ratio=MIN_RATIO):
 
 def grid_worst(d: rf.Dense, f_sorted) -> float:
     """The worst interval of a set of points: its true variation over the limits."""
-    vdb, vdeg = interval_ranges(d, f_sorted)
+    vdb, vdeg = d.interval_variation(f_sorted)
     return float(max(np.max(vdb) / LIMITS[0], np.max(vdeg) / LIMITS[1]))
-
-
-def interval_ranges(d: rf.Dense, f_sorted):
-    """Per interval, the range of the true dB and deg over the dense points inside it and
-    their two neighbours outside (vectorised: ``reduceat`` over the intervals)."""
-    n = d.f.size
-    idx = np.clip(np.searchsorted(d.f, f_sorted), 0, n - 1)
-    starts = np.append(idx[:-1], idx[-1])
-    left = np.clip(idx[:-1] - 1, 0, n - 1)
-    right = idx[1:]
-    out = []
-    for y in (d.db, d.deg):
-        mx = np.maximum.reduceat(y, starts)[:-1]
-        mn = np.minimum.reduceat(y, starts)[:-1]
-        mx = np.maximum(mx, np.maximum(y[left], y[right]))
-        mn = np.minimum(mn, np.minimum(y[left], y[right]))
-        out.append(mx - mn)
-    return out
 
 
 def fixed_equal_worst(d: rf.Dense, f_lo, f_hi, worst: float) -> int:
@@ -105,21 +87,7 @@ def excitation_s(frequency_hz, fs, periods=20.0) -> float:
 
 
 def judge(d, f, grid, u=0.0, min_ratio=MIN_RATIO):
-    fs = np.sort(f)
-    vdb, vdeg = interval_ranges(d, fs)
-    if u:
-        a = np.abs(d.at(fs))
-        sdb = 20 / math.log(10) * u / math.sqrt(2) / a
-        sdeg = np.degrees(u / math.sqrt(2) / a)
-        adb, adeg = 5 * np.hypot(sdb[1:], sdb[:-1]), 5 * np.hypot(sdeg[1:], sdeg[:-1])
-    else:
-        adb = adeg = 0.0
-    split = fs[1:] / fs[:-1] >= min_ratio ** 2
-    bad = ((vdb > 2 * LIMITS[0] + adb) | (vdeg > 2 * LIMITS[1] + adeg)) & split
-    peaks = d.peak_errors(fs, d.at(fs))
-    oracle = d.oracle_count(grid, *LIMITS, min_ratio)
-    worst = float(max(np.max(vdb) / LIMITS[0], np.max(vdeg) / LIMITS[1]))
-    return int(bad.sum()), int(bad.size), peaks, oracle, worst
+    return rf.judge(d, f, grid, LIMITS, min_ratio, u)
 
 
 def part_family(n, seed):

@@ -70,23 +70,32 @@ class Dense:
 
     def interval_variation(self, frequency_hz) -> tuple[np.ndarray, np.ndarray]:
         """Per interval between neighbouring measured frequencies (sorted): the range of
-        the true dB and deg over it (the dense points inside plus its ends)."""
+        the true dB over it (the dense points inside plus its two ends, exactly) and of
+        the true phase in degrees (the dense points inside plus their neighbours outside,
+        on the dense unwrapping). Vectorised (``reduceat``): the benchmarks call it on
+        grids of millions of points."""
         fs = np.sort(np.asarray(frequency_hz, float))
+        n = self.f.size
         idx = np.searchsorted(self.f, fs)
-        # the interval's ends, exactly
+        a, b = idx[:-1], idx[1:]                     # inner dense points: [a, b)
+        empty = b <= a
+        starts = np.clip(a, 0, n - 1)
+
+        def inner(y, reduce, fill):
+            r = reduce.reduceat(y, np.append(starts, 0))[:-1] if starts.size else starts
+            # reduceat gives y[start] for an empty slice: not inside, so no value
+            return np.where(empty, fill, r)
+
         hdb = 20 * np.log10(np.abs(self.at(fs)))
-        db, deg = [], []
-        for k in range(fs.size - 1):
-            a, b = idx[k], idx[k + 1]
-            inner_db = self.db[a:b]
-            inner_deg = self.deg[a:b]
-            # the ends' phase on the dense unwrapping: the neighbouring dense values
-            lo_db = min(hdb[k], hdb[k + 1], inner_db.min(initial=np.inf))
-            hi_db = max(hdb[k], hdb[k + 1], inner_db.max(initial=-np.inf))
-            seg = self.deg[max(a - 1, 0):min(b + 1, self.deg.size)]
-            db.append(hi_db - lo_db)
-            deg.append(np.ptp(seg) if seg.size else 0.0)
-        return np.asarray(db), np.asarray(deg)
+        hi_db = np.maximum(np.maximum(hdb[:-1], hdb[1:]), inner(self.db, np.maximum, -np.inf))
+        lo_db = np.minimum(np.minimum(hdb[:-1], hdb[1:]), inner(self.db, np.minimum, np.inf))
+        left = np.clip(a - 1, 0, n - 1)
+        right = np.clip(b, 0, n - 1)
+        hi_deg = np.maximum(np.maximum(self.deg[left], self.deg[right]),
+                            inner(self.deg, np.maximum, -np.inf))
+        lo_deg = np.minimum(np.minimum(self.deg[left], self.deg[right]),
+                            inner(self.deg, np.minimum, np.inf))
+        return hi_db - lo_db, hi_deg - lo_deg
 
     def peaks(self, prominence_db: float = 3.0) -> list[tuple[float, float]]:
         """The true magnitude peaks (frequency, dB) standing out by ``prominence_db``."""
@@ -182,3 +191,29 @@ def small_system(rng: np.random.Generator, f_modes=(60.0, 1500.0)) -> ModalSyste
         ratio = 1.0 + rng.choice([-1, 1]) * rng.uniform(0.02, 0.08)
         modes.append(Mode(m.frequency_hz * ratio, m.damping, -m.gain * rng.uniform(0.3, 1.0)))
     return ModalSystem(tuple(modes))
+
+
+def judge(d: Dense, f, grid, limits=(1.0, 10.0), min_ratio=1.0001, u=0.0):
+    """How well the points ``f`` resolve the truth ``d``: ``(bad, intervals, peak_errors,
+    oracle, worst)``. ``bad`` counts the intervals whose true variation exceeds 2x the
+    limits (dB, deg), among those still splittable at ``min_ratio``; with a noise
+    uncertainty ``u`` (of the complex values) the bound is widened by 5 standard
+    uncertainties of the change (the placement ignores changes within 2, and the measured
+    change is itself off by up to 3). ``oracle``: the greedy walk's point count
+    (:meth:`Dense.oracle_count`); ``worst``: the worst interval over the limits."""
+    f = np.asarray(f, float)
+    fs = np.sort(f)
+    vdb, vdeg = d.interval_variation(fs)
+    if u:
+        amp = np.abs(d.at(fs))
+        sdb = 20 / np.log(10) * u / np.sqrt(2) / amp
+        sdeg = np.degrees(u / np.sqrt(2) / amp)
+        adb, adeg = 5 * np.hypot(sdb[1:], sdb[:-1]), 5 * np.hypot(sdeg[1:], sdeg[:-1])
+    else:
+        adb = adeg = 0.0
+    splittable = fs[1:] / fs[:-1] >= min_ratio ** 2
+    bad = ((vdb > 2 * limits[0] + adb) | (vdeg > 2 * limits[1] + adeg)) & splittable
+    peaks = d.peak_errors(fs, d.at(fs))
+    oracle = d.oracle_count(grid, *limits, min_ratio)
+    worst = float(max(np.max(vdb) / limits[0], np.max(vdeg) / limits[1]))
+    return int(bad.sum()), int(bad.size), peaks, oracle, worst

@@ -68,23 +68,10 @@ def truths():
 
 
 def judge(d: rf.Dense, f, grid=GRID, u=0.0, min_ratio=MIN_RATIO, limits=LIMITS):
-    """(bad intervals, intervals, peak errors, count / oracle) of the points ``f``."""
-    fs = np.sort(f)
-    vdb, vdeg = d.interval_variation(fs)
-    if u:
-        a = np.abs(d.at(fs))
-        sdb = 20 / math.log(10) * u / math.sqrt(2) / a
-        sdeg = np.degrees(u / math.sqrt(2) / a)
-        # the placement judges a change beyond K_NOISE = 2 of its standard uncertainties,
-        # and the measured change is itself off by up to 3 of them (99.7 %)
-        adb, adeg = 5 * np.hypot(sdb[1:], sdb[:-1]), 5 * np.hypot(sdeg[1:], sdeg[:-1])
-    else:
-        adb = adeg = 0.0
-    splittable = fs[1:] / fs[:-1] >= min_ratio ** 2
-    bad = ((vdb > 2 * limits[0] + adb) | (vdeg > 2 * limits[1] + adeg)) & splittable
-    peaks = d.peak_errors(fs, d.at(fs))
-    ratio = f.size / d.oracle_count(grid, *limits, min_ratio)
-    return int(bad.sum()), int(bad.size), peaks, ratio
+    """(bad intervals, intervals, peak errors, count / oracle) of the points ``f``
+    (:func:`resolution_family.judge`)."""
+    bad, n, peaks, oracle, _ = rf.judge(d, f, grid, limits, min_ratio, u)
+    return bad, n, peaks, np.asarray(f).size / oracle
 
 
 def exact(d: rf.Dense):
