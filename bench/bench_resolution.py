@@ -24,7 +24,9 @@ scipy.signal on a dense log grid (``tests/support/resolution_family.py``).
 * jumps: the hardening loop of ``tests/identify/test_hb_continuation.py`` swept up and down,
   a fixed log grid of ratio 1.002 against auto resolution (15 coarse points, monotonic,
   min_step_ratio 1.002) at 1 dB and at 0.15 dB: where each sweep jumps, points and
-  excitation time.
+  excitation time; then a family of 18 loops (damping 0.03/0.05/0.08, force 0.3/0.5/0.7
+  K delta, stiffening 1/3 K) at 1 dB, gliding between points and stepping abruptly:
+  how many jump steps hold the fine grid's jump, and how wide they are.
 """
 
 from __future__ import annotations
@@ -205,17 +207,15 @@ def part_measured():
 
 def part_jumps():
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "sweep"))
-    from test_resolution import hardening_table, jumps
+    from test_resolution import AUTO_1DB, FINE, brackets, hardening_table, jumps, loop_table
 
     from sinelab.sweep.config import config_from_table
     from sinelab.sweep.measure import run_config
 
     folder = Path(tempfile.mkdtemp())
-    runs = [("fixed 1.002", {"points": 348})]
+    runs = [("fixed 1.002", FINE)]
     for db in (1.0, 0.15):
-        runs.append((f"auto {db:g} dB", {"points": 15, "resolution": "auto",
-                                         "min_step_ratio": 1.002, "max_step_db": db,
-                                         "max_step_deg": 10.0, "max_points": 2000}))
+        runs.append((f"auto {db:g} dB", {**AUTO_1DB, "max_step_db": db}))
     print("jumps: hardening loop (folds 69.66 Hz up, 48.72 Hz down), up-down, fixed settling "
           "0.5 s")
     for name, freq in runs:
@@ -225,7 +225,49 @@ def part_jumps():
         print(f"  {name:<12}: up jumps after {j['up'][0]:.3f} Hz ({j['up'][1]} points), down "
               f"after {j['down'][0]:.3f} Hz ({j['down'][1]} points); excitation "
               f"{stats.signal_s:.0f} s")
+    print("jumps over a family of loops (damping x force x stiffening), 1 dB / 10 deg: does "
+          "the auto sweep's jump step hold the fine grid's, and how wide is it")
+    from sinelab.sweep import resolution as res_mod
 
+    gliding = res_mod.Placement.glides
+    for glide in (True, False):
+        if not glide:
+            res_mod.Placement.glides = property(lambda self: False)
+        held = n = 0
+        widths = {"up": [], "down": []}
+        points = {"fine": 0, "auto": 0}
+        times = {"fine": 0.0, "auto": 0.0}
+        for zeta in (0.03, 0.05, 0.08):
+            for force in (0.3, 0.5, 0.7):
+                for alpha in (1.0, 3.0):
+                    got = {}
+                    for name, freq in (("fine", FINE), ("auto", AUTO_1DB)):
+                        out = folder / f"{name}.h5"
+                        out.unlink(missing_ok=True)
+                        st = run_config(config_from_table(
+                            loop_table(name, freq, zeta, force, alpha)), out)
+                        got[name] = (brackets(out), st.signal_s)
+                    if got["fine"][0] is None or got["auto"][0] is None:
+                        continue
+                    for d in ("up", "down"):
+                        a0, a1, na = got["auto"][0][d]
+                        f0, f1, nf = got["fine"][0][d]
+                        lo_a, hi_a = sorted((a0, a1))
+                        lo_f, hi_f = sorted((f0, f1))
+                        held += lo_a <= hi_f and lo_f <= hi_a
+                        n += 1
+                        widths[d].append(100 * math.log(hi_a / lo_a))
+                        points["fine"] += nf
+                        points["auto"] += na
+                    times["fine"] += got["fine"][1]
+                    times["auto"] += got["auto"][1]
+        print(f"  {'gliding' if glide else 'abrupt '}: {held}/{n} jump steps hold the fine "
+              f"grid's jump; step width up median {np.median(widths['up']):.2f} % (max "
+              f"{max(widths['up']):.2f}), down median {np.median(widths['down']):.2f} % (max "
+              f"{max(widths['down']):.2f}); points {points['auto']} against "
+              f"{points['fine']}, excitation {times['auto']:.0f} s against "
+              f"{times['fine']:.0f} s")
+    res_mod.Placement.glides = gliding
 
 def main():
     ap = argparse.ArgumentParser()

@@ -36,9 +36,13 @@ Two ways of placing them:
   others are ``"stepped"``). A step that turned out too big makes the next one smaller
   in proportion. The first step is :data:`FIRST_STEP` of the grid's. A stepping sweep
   cannot go back: a feature that its last points do not announce (a zero and a pole
-  close together, whose far fields cancel) can fall inside one step, and a large step
-  near a fold can kick a nonlinear system onto the other branch early; a finer grid or
-  tighter limits keep the steps short there.
+  close together, whose far fields cancel) can fall inside one step, and a jump at the
+  end of a branch that nothing announces (a linear branch ending where the nonlinearity
+  engages) is bracketed only by the step it falls in; a finer grid or tighter limits
+  keep the steps short there. Between its points a monotonic sweep glides (the
+  frequency moves along a raised cosine over :data:`GLIDE_PERIODS`, phase-continuous,
+  see ``Engine.glide``): an abrupt step of a few per cent kicks a nonlinear system near
+  the end of its branch onto the other one early, which a fine grid's small steps do not.
 
 Noise and flags: a change is judged beyond its noise, ``max(0, |dy| - K sigma_dy)`` with
 ``K =`` :data:`K_NOISE` and ``sigma_dy`` from the two points' uncertainties (and an
@@ -50,7 +54,7 @@ at ``min_step_ratio`` in any case, so it always ends.
 Use: :class:`Placement` is what the engine iterates (``for p in placement: ...;
 placement.measured(p, point)``); for a fixed plan it is the plan's points and changes
 nothing. Given the points a resumed sweep already has (``prior``), it replays them and
-goes on where the sweep would have. ``unresolved`` counts what stayed beyond the limits
+goes on where the sweep would have. ``unresolved`` lists what stayed beyond the limits
 (at ``min_step_ratio``, a jump, ``max_points``). :func:`place` runs the same placement on
 any function of frequency (an exact response, a prediction), for tests, benches and
 predictions.
@@ -81,6 +85,9 @@ GROWTH = 2.0
 SINGULAR_SHARE = 0.25
 #: the stepping mode's first step, as a share of the grid step
 FIRST_STEP = 0.25
+#: a monotonic sweep glides from one point's frequency to the next over at least this
+#: many periods (of the next point; whole blocks), instead of stepping abruptly
+GLIDE_PERIODS = 10.0
 #: a magnitude extremum's vertex must be within this share of max_step_db of the
 #: measured extremum (inserting mode)
 PEAK_SHARE = 0.25
@@ -287,12 +294,14 @@ class Inserting(_Walker):
         self.queue.extend((float(f), "inserted", -1) for f in mids)
 
     @property
-    def unresolved(self) -> int:
-        """Intervals still changing by more than the limits (beyond noise): at the finest
-        step, or ``max_points`` reached."""
+    def unresolved(self) -> list[tuple[float, float]]:
+        """The intervals (lower, upper frequency, Hz) still changing by more than the
+        limits (beyond noise): at the finest step, or ``max_points`` reached."""
         if self.count < 2:
-            return 0
-        return int(np.count_nonzero(self.scores()[2] > 1.0))
+            return []
+        xa, xb, score = self.scores()
+        k = np.flatnonzero(score > 1.0)
+        return [(float(np.exp(xa[i])), float(np.exp(xb[i]))) for i in k]
 
 
 # -- stepping -------------------------------------------------------------------------------
@@ -306,14 +315,15 @@ class Stepping(_Walker):
         self.sign = -1.0 if self.descending else 1.0
         self.gi = 0            # the next grid point not yet measured
         self._planned = 0.0    # the step planned when the last one was cut to a grid point
-        self._unresolved = 0
+        self._unresolved: list[tuple[float, float]] = []
 
     def add(self, frequency_hz, value, uncertainty) -> None:
         super().add(frequency_hz, value, uncertainty)
         if self.count >= 2:
             e = self._step_excess(-1)
             if np.max(e / self.limits, initial=0.0) > 1.0:
-                self._unresolved += 1
+                pair = sorted((math.exp(self.x[-2]), math.exp(self.x[-1])))
+                self._unresolved.append((pair[0], pair[1]))
 
     def replay(self, frequency_hz, value, uncertainty, placement: str) -> None:
         """Take in a point measured before (a resumed sweep), in measured order: where
@@ -401,10 +411,11 @@ class Stepping(_Walker):
         return max(min(step, cap), h_min)
 
     @property
-    def unresolved(self) -> int:
-        """Steps that changed by more than the limits (beyond noise): at the finest step,
-        or a jump (it cannot go back)."""
-        return self._unresolved
+    def unresolved(self) -> list[tuple[float, float]]:
+        """The steps (lower, upper frequency, Hz) that changed by more than the limits
+        (beyond noise): at the finest step, a jump, or a feature the trend did not
+        announce (it cannot go back)."""
+        return list(self._unresolved)
 
 
 def _same(f0: float, f1: float) -> bool:
@@ -432,6 +443,11 @@ def _longest_within(rate: np.ndarray, curvature: np.ndarray, target: float,
         after = turn & ~before
         h = np.where(after, r / c + np.sqrt(2 * np.maximum(target - top, 0.0) / c), h)
     return float(min(np.min(h, initial=np.inf), cap))
+
+
+def glide_blocks(periods_per_block: int) -> int:
+    """Whole blocks of a point that cover :data:`GLIDE_PERIODS`."""
+    return max(1, int(math.ceil(GLIDE_PERIODS / periods_per_block - 1e-9)))
 
 
 def walker_for(grid_hz, resolution: Resolution, direction: str):
@@ -503,10 +519,18 @@ class Placement:
         return replace(point, extra={**point.extra, "placement": p.placement})
 
     @property
-    def unresolved(self) -> int:
-        """Intervals (inserting) or steps (stepping) still changing by more than the
-        limits: at the finest step, a jump, or ``max_points`` reached; 0 when fixed."""
-        return self.walker.unresolved if self.auto else 0
+    def glides(self) -> bool:
+        """The engine glides between this plan's points (a monotonic auto plan:
+        :meth:`Engine.glide <sinelab.sweep.scheduler.Engine.glide>`)."""
+        return isinstance(self.walker, Stepping)
+
+    @property
+    def unresolved(self) -> list[tuple[float, float]]:
+        """The intervals (inserting) or steps (stepping), as (lower, upper) frequency in
+        Hz, still changing by more than the limits: at the finest step, a jump, a feature
+        a stepping sweep's trend did not announce, or ``max_points`` reached; none when
+        fixed."""
+        return self.walker.unresolved if self.auto else []
 
 
 def point_values(point: FRFPoint, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -46,7 +46,7 @@ from sinelab.sweep.level import (LEVEL_FLAG, LevelController, amplitude_cap,
                                  transition_blocks, transition_envelope)
 from sinelab.sweep.noise_floor import NoiseFloor
 from sinelab.sweep.plan import PointPlan, SweepPlan, floor_samples, ramp_blocks_for
-from sinelab.sweep.resolution import Placement, check_resolution
+from sinelab.sweep.resolution import Placement, check_resolution, glide_blocks
 from sinelab.sweep.uncertainty import point_uncertainty, residual_uncertainty
 
 
@@ -91,6 +91,8 @@ class RunStats:
     #: auto resolution: intervals (or steps) still changing by more than the limits (at
     #: min_step_ratio, a jump, or max_points reached; see sinelab.sweep.resolution)
     unresolved: int = 0
+    #: where: (sweep name, lower Hz, upper Hz) of each
+    unresolved_hz: list[tuple[str, float, float]] = field(default_factory=list)
     sweeps: list[str] = field(default_factory=list)
 
     @property
@@ -477,6 +479,26 @@ class Engine:
         self.theta = (self.theta + dem.step * blocks) % (2.0 * np.pi)
         self.held_amplitude = a_to
 
+    def glide(self, plan: SweepPlan, f_from_hz: float, p: PointPlan) -> None:
+        """Move the excitation from ``f_from_hz`` to ``p``'s frequency smoothly: the
+        instantaneous frequency follows a raised cosine over whole blocks of ``p``
+        covering :data:`~sinelab.sweep.resolution.GLIDE_PERIODS`, phase-continuous, at
+        the amplitude playing (changed to ``p``'s on the way, but for a levelled plan,
+        whose controller changes it at the new frequency). A monotonic auto sweep glides
+        between its points: its steps are longer than a fine grid's, and an abrupt step
+        kicks a nonlinear system near a fold onto the other branch early."""
+        fs = self.instrument.sample_rate_hz
+        a_from = p.amplitude if self.held_amplitude is None else self.held_amplitude
+        a_to = a_from if plan.level is not None else p.amplitude
+        n = glide_blocks(p.periods_per_block) * p.block_samples
+        s = 0.5 - 0.5 * np.cos(np.pi * np.arange(n) / n)
+        omega = 2.0 * np.pi * (f_from_hz + (p.frequency_hz - f_from_hz) * s) / fs
+        phase = self.theta + np.concatenate(([0.0], np.cumsum(omega)))
+        self._play(plan.excitation_channel,
+                   (a_from + (a_to - a_from) * s) * np.sin(phase[:-1]))
+        self.theta = float(phase[-1] % (2.0 * np.pi))
+        self.held_amplitude = a_to
+
     def record_floor(self, plan: SweepPlan, samples: int) -> NoiseFloor | None:
         """Record every channel with the excitation at zero for ``samples`` samples (in
         chunks of at most a quarter of a second), before anything is played. A stream
@@ -542,6 +564,9 @@ class Engine:
                         last_point = (plan, p)  # before the ramp-in: a failure there ramps out too
                         if i == 0 and k == 0:
                             self._ramp(plan, p, rising=True)
+                        elif k > 0 and placement.glides:
+                            self.glide(plan, f_last, p)
+                        f_last = p.frequency_hz
                         point = placement.measured(p, self._measure_valid(plan, p))
                         sink.point(plan, point)
                         self.stats.points += 1
@@ -556,7 +581,9 @@ class Engine:
                                                                point.transient)
                         if self.progress is not None:
                             self.progress(plan, p, k + 1, self.stats.signal_s)
-                    self.stats.unresolved += placement.unresolved
+                    gaps = placement.unresolved
+                    self.stats.unresolved += len(gaps)
+                    self.stats.unresolved_hz.extend((plan.name, a, b) for a, b in gaps)
                     status = "complete"
                 finally:
                     sink.end(plan, status)

@@ -133,9 +133,14 @@ def noise_limited_note(stats) -> str | None:
         lines.append(f"note: {stats.excess} point(s) scatter more than the noise floor "
                      "explains (flag excess_scatter): their uncertainty is their own scatter")
     if getattr(stats, "unresolved", 0):
+        where = getattr(stats, "unresolved_hz", [])
+        shown = ", ".join(f"{a:.6g}-{b:.6g} Hz" + (f" ({n})" if len(stats.sweeps) > 1 else "")
+                          for n, a, b in where[:6])
+        more = f" and {len(where) - 6} more" if len(where) > 6 else ""
         lines.append(f"note: auto resolution left {stats.unresolved} interval(s) changing by "
-                     "more than max_step_db / max_step_deg (at min_step_ratio, a jump, or "
-                     "max_points reached)")
+                     "more than max_step_db / max_step_deg (at min_step_ratio, a jump, a "
+                     "feature a monotonic sweep's trend did not announce, or max_points "
+                     f"reached): {shown}{more}; a finer grid or tighter limits resolve them")
     if stats.noise_limited:
         lines.append(f"note: {stats.noise_limited} settled point(s) met the settling "
                      f"tolerance only within their own noise: estimated transient up to "

@@ -362,31 +362,146 @@ def jumps(path):
     return out
 
 
+def brackets(path):
+    """Per direction: the last point on the branch the sweep came on and the first on the
+    other (the largest change of |Y| between neighbours, more than 3 dB), and the number
+    of points; None when a direction has no jump."""
+    out = {}
+    for d in read_sweeps(path):
+        db = d.responses["Y"].mag_db
+        k = int(np.argmax(np.abs(np.diff(db))))
+        if abs(db[k + 1] - db[k]) <= 3.0:
+            return None
+        out[d.metadata["direction"]] = (float(d.frequency_hz[k]), float(d.frequency_hz[k + 1]),
+                                        len(d))
+    return out
+
+
+def loop_table(name, frequencies, zeta, force_share, alpha_share):
+    """The hardening loop with damping zeta, force ``force_share K delta`` and the spring
+    stiffening by ``alpha_share K`` beyond the dead zone."""
+    t = hardening_table(name, frequencies)
+    t["instrument"]["blocks"][0]["denominator"] = [M, 2 * zeta * math.sqrt(K * M), K]
+    t["instrument"]["nonlinearity"]["alpha"] = alpha_share * K
+    t["excitation"]["amplitude"] = force_share * K * DELTA
+    return t
+
+
+FINE = {"points": 348}
+AUTO_1DB = {"points": 15, "resolution": "auto", "min_step_ratio": 1.002, "max_step_db": 1.0,
+            "max_step_deg": 10.0, "max_points": 2000}
+
+
 def test_stepping_finds_the_jumps_where_a_fine_grid_does(tmp_path):
     """The hardening loop of test_hb_continuation (folds at 69.66 and 48.72 Hz): a fixed
     log grid of ratio 1.002 (348 points a direction) against auto resolution on a 15-point
-    grid (monotonic, as for every up-down sweep), min_step_ratio 1.002: both jumps within
-    the fine grid's step of where it finds them, with fewer than half the points.
+    grid (monotonic, as for every up-down sweep), min_step_ratio 1.002, at the default
+    1 dB / 10 deg and at 0.15 dB: both jumps within the fine grid's step of where it
+    finds them, with fewer than half the points.
 
-    The limits: 1 dB finds the up sweep's jump (the upper branch steepens towards its
-    fold, and the steps shrink), but on the way down the lower branch rises gently to its
-    fold, and a step of 1.6 % kicks the state over early; 0.15 dB keeps the steps short
-    enough there."""
+    The glide between points is what keeps the down sweep's jump in place: on the way
+    down the lower branch is linear up to its end (no trend announces it) and steps of
+    1.6 %; stepped abruptly, the transient kicks the state over a step early (at 49.56
+    Hz, 1.7 % before the fine grid); gliding, it stays on its branch."""
     fine = tmp_path / "fine.h5"
-    run_config(config_from_table(hardening_table("fine", {"points": 348})), fine)
+    run_config(config_from_table(hardening_table("fine", FINE)), fine)
     ref = jumps(fine)
     step = 2.0 ** (1 / 347)
-    for db, which in ((1.0, ("up",)), (0.15, ("up", "down"))):
+    for db in (1.0, 0.15):
         out = tmp_path / f"auto{db}.h5"
-        run_config(config_from_table(hardening_table(
-            "auto", {"points": 15, "resolution": "auto", "min_step_ratio": 1.002,
-                     "max_step_db": db, "max_step_deg": 10.0, "max_points": 2000})), out)
+        run_config(config_from_table(hardening_table("auto", {**AUTO_1DB, "max_step_db": db})),
+                   out)
         got = jumps(out)
-        for direction in which:
+        for direction in ("up", "down"):
             f_auto, n_auto = got[direction]
             f_fine, n_fine = ref[direction]
             assert abs(math.log(f_auto / f_fine)) <= math.log(step), (db, direction, got, ref)
             assert n_auto < n_fine / 2, (db, direction, got, ref)
+
+
+def test_without_the_glide_the_down_jump_comes_early(tmp_path, monkeypatch):
+    """The same 1 dB sweep with abrupt steps between points (what a fixed grid does):
+    the down sweep leaves its branch a step before the fine grid does. This is what the
+    glide is for; if it fails, the glide is no longer needed, or no longer used."""
+    from sinelab.sweep import resolution
+
+    monkeypatch.setattr(resolution.Placement, "glides", property(lambda self: False))
+    out = tmp_path / "abrupt.h5"
+    run_config(config_from_table(hardening_table("abrupt", AUTO_1DB)), out)
+    f_auto, _ = jumps(out)["down"]
+    assert f_auto > 48.747 * 1.01, f_auto
+
+
+@pytest.mark.parametrize("zeta, force_share, alpha_share",
+                         [(0.03, 0.5, 3.0), (0.05, 0.7, 1.0), (0.08, 0.5, 1.0), (0.08, 0.7, 3.0)])
+def test_stepping_brackets_every_jump_where_the_fine_grid_finds_it(tmp_path, zeta, force_share,
+                                                                   alpha_share):
+    """Loops nobody tuned for (damping, force, stiffening), at the default 1 dB / 10 deg:
+    the step over which the auto sweep jumps holds the fine grid's jump (the two
+    brackets overlap), with fewer than a third of the points. How tightly: the up jumps
+    end branches that steepen towards their folds, and the steps shrink there; the down
+    jumps end linear branches that nothing announces, and only the step's length
+    brackets them (bench/bench_resolution.py --parts jumps reports both)."""
+    got = {}
+    for name, freq in (("fine", FINE), ("auto", AUTO_1DB)):
+        out = tmp_path / f"{name}.h5"
+        run_config(config_from_table(loop_table(name, freq, zeta, force_share, alpha_share)),
+                   out)
+        got[name] = brackets(out)
+    assert got["fine"] is not None and got["auto"] is not None, got
+    for direction in ("up", "down"):
+        a0, a1, n_auto = got["auto"][direction]
+        f0, f1, n_fine = got["fine"][direction]
+        lo_a, hi_a = sorted((a0, a1))
+        lo_f, hi_f = sorted((f0, f1))
+        assert lo_a <= hi_f and lo_f <= hi_a, (direction, got)
+        assert hi_a / lo_a < 1.05, (direction, got)          # never a coarse grid step
+        assert n_auto < n_fine / 3, (direction, got)
+
+
+def test_a_monotonic_sweep_glides_between_its_points():
+    """The excitation of a monotonic auto sweep, as played: its instantaneous frequency
+    (scipy.signal.hilbert) moves between points by at most the raised cosine's slope
+    over GLIDE_PERIODS (pi / 2 of the change over the glide, per glide length), and
+    never jumps; an inserting sweep of the same system steps abruptly (the check can
+    fail)."""
+    from scipy.signal import hilbert
+
+    from sinelab.sweep.resolution import GLIDE_PERIODS
+    from spy import Spy
+
+    system = rf.modal([(120.0, 0.02, 1.0)])
+    fs = 5_000.0
+    grid = frequency_grid(start_hz=60.0, stop_hz=240.0, points=5)
+    out = {}
+    for monotonic in (True, False):
+        plans = make_plans(
+            name="g", sample_rate_hz=fs, excitation_channel="x", frequency_hz=grid,
+            amplitude=1.0, settling=Settling(mode="fixed", periods=10, noise_floor_s=0.0),
+            integration=Integration(periods=10, harmonics=1),
+            resolution=Resolution(mode="auto", min_step_ratio=1.002, monotonic=monotonic))
+        spy = Spy(LTIInstrument(system, fs))
+        sink = ListSink()
+        Engine(spy, (ResponseSpec("H", "y/x"),)).run(plans, sink)
+        x = np.concatenate(spy.played)
+        f_inst = np.diff(np.unwrap(np.angle(hilbert(x)))) * fs / (2 * np.pi)
+        period = int(fs / 60.0)
+        core = f_inst[5 * period:-5 * period]              # away from the ramps' edges
+        smooth = np.convolve(core, np.ones(period) / period, mode="valid")
+        pts = sink.only()
+        fr = np.array([p.frequency_hz for p in pts])
+        largest_step = np.max(np.abs(np.diff(fr)))
+        # the largest change of the smoothed frequency over one 60 Hz period
+        out[monotonic] = (np.max(np.abs(smooth[period:] - smooth[:-period])), largest_step,
+                          len(pts))
+    glide_move, step, n = out[True]
+    # a glide of at least GLIDE_PERIODS periods of the higher frequency (<= 240 Hz) takes
+    # >= GLIDE_PERIODS / 240 s; over one period (1 / 60 s) its frequency moves at most
+    # pi / 2 * step * (240 / 60) / GLIDE_PERIODS, plus the smoothing's ripple
+    bound = math.pi / 2 * step * (240.0 / 60.0) / GLIDE_PERIODS
+    assert n > 5 and glide_move <= 1.2 * bound + 1.0, out
+    abrupt_move, abrupt_step, _ = out[False]
+    assert abrupt_move >= 0.8 * abrupt_step > 2 * (1.2 * bound + 1.0), out
 
 
 # -- readers: plot, report, export of a sweep stored in measured order --------------------
@@ -706,3 +821,30 @@ def test_the_prediction_of_an_auto_config_resolves_what_the_measurement_does(tmp
     assert d.db.max() - 20 * np.log10(np.abs(d.at(cfg.frequency_hz))).max() > 10
     h = ds.response("H").value
     assert np.max(np.abs(h - d.at(f)) / np.abs(d.at(f))) < 1e-6     # the exact response
+
+
+def test_the_run_names_where_auto_resolution_left_a_step_beyond_the_limits(tmp_path):
+    """`sweep run` of the up-down hardening loop: each jump is a step beyond the limits
+    that a monotonic sweep cannot go back over; the note names both, the up jump's step
+    holding where the fine grid of test_stepping_finds_the_jumps_where_a_fine_grid_does
+    jumps (after 69.700 Hz), the down jump's the other (after 48.747 Hz), and each is a
+    step the stored sweep has between neighbouring points."""
+    import re
+    import tomli_w
+    from click.testing import CliRunner
+
+    from sinelab.sweep.cli.app import main
+
+    cfg = tmp_path / "loop.toml"
+    cfg.write_text(tomli_w.dumps(hardening_table("loop", AUTO_1DB)))
+    out = tmp_path / "loop.h5"
+    r = CliRunner().invoke(main, ["run", str(cfg), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    note = next(line for line in r.output.splitlines() if "auto resolution left" in line)
+    spans = [(float(a), float(b)) for a, b in re.findall(r"([\d.]+)-([\d.]+) Hz", note)]
+    n = int(re.search(r"left (\d+) interval", note).group(1))
+    assert len(spans) == n >= 2, note
+    assert any(a < 69.70 < b for a, b in spans) and any(a < 48.747 < b for a, b in spans), note
+    stored = {tuple(sorted(np.round(s, 3))) for d in read_sweeps(out)
+              for s in zip(d.frequency_hz[:-1], d.frequency_hz[1:])}
+    assert all((round(a, 3), round(b, 3)) in stored for a, b in spans), (spans, stored)
