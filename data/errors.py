@@ -21,3 +21,21 @@ class ConfigError(SinelabError, ValueError):
 class StoreError(SinelabError, OSError):
     """An HDF5 file cannot be read or written as a sinelab file."""
 
+
+
+class MissingDependencyError(SinelabError, ImportError):
+    """An optional package that this function needs is not installed; the message names
+    the extra that installs it (``pip install "sinelab[uff]"``)."""
+
+
+def require(module: str, extra: str, what: str):
+    """Import an optional ``module`` or raise :class:`MissingDependencyError` naming the
+    ``extra`` that installs it; ``what`` says what needs it ("UFF export")."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise MissingDependencyError(
+            f"{what} needs {module}, which is not installed: pip install -e \".[{extra}]\" "
+            f"(or pip install {module})") from None

@@ -13,14 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from sinelab.data.errors import ConfigError, SinelabError
+from sinelab.data.errors import ConfigError, MissingDependencyError
 from sinelab.data.frf import FRFDataset, ResponseData, ResponseSpec
 
 __all__ = ["MissingDependencyError", "from_frd", "to_frd"]
-
-
-class MissingDependencyError(SinelabError, ImportError):
-    """An optional package that this function needs is not installed."""
 
 
 def _control():
