@@ -70,7 +70,8 @@ def predict_plan(instrument, plan, responses, *, model: str = "discrete"):
     rows = np.arange(f.size)
     a = sol.amplitude[rows, 0, pick]
     gain = sol.gain[rows, 0, pick]
-    count = sol.count[:, 0]
+    # a linear loop has one response (the zero DF balances at every amplitude)
+    count = sol.count[:, 0] if loop.nonlinearity is not None else np.ones(f.size, int)
     phasors = lin.signal_phasors(gain) * amps[:, None]            # (F, S)
     resp = predict_responses(lin, gain, responses)
     h = plan.integration.harmonics

@@ -295,7 +295,7 @@ def _start_values(base, free, start) -> dict[str, float]:
     for k in free:
         if not out[k] > 0:
             raise ConfigError(f"start.{k} = {out[k]!r}: a free parameter must start > 0 "
-                              "(give start)")
+                              "(give start; on the command line --start NAME=VALUE)")
     return out
 
 

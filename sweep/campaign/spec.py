@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from sinelab.data import shipped_path
 from sinelab.data.errors import ConfigError
 from sinelab.data.validate import Section, check_name, read_toml
 
@@ -120,6 +121,15 @@ def campaign_from_table(table: Mapping[str, Any], *, source: str = "",
     base = top.raw("base")
     if isinstance(base, str):
         base_path = Path(base) if path is None else (path.parent / base)
+        if not base_path.is_file():
+            where = (f"relative to the campaign file, in {path.parent.resolve()}"
+                     if path is not None else "relative to the working directory")
+            hint = ""
+            shipped = shipped_path(f"examples/{Path(base).name}")
+            if shipped.is_file():
+                hint = f"; a shipped config of that name is {shipped}"
+            raise ConfigError(f"base = {base!r}: no such sweep config {base_path} (looked "
+                              f"{where}){hint}")
         base_table, _ = read_toml(base_path)
     elif isinstance(base, Mapping):
         base_table = dict(base)

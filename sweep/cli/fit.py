@@ -78,6 +78,9 @@ def _datasets(path, sweeps):
 @click.option("--delay", default="0",
               help="rational: known delay in s, or 'fit' to estimate it.")
 @click.option("--stable", is_flag=True, help="rational: enforce stable poles.")
+@click.option("--start", "start", default=None,
+              help="cd-drive: start values of free parameters, NAME=VALUE,... (e.g. "
+                   "alpha=5,delta=2e-8); default: the sweeps' instrument values.")
 @click.option("--curves", default=None,
               help="Also write the fitted model at the measured points (NAME-fit) into "
                    "this HDF5 file, for sweep report.")
@@ -89,9 +92,9 @@ def _datasets(path, sweeps):
                  response="--response", kind="--kind", method="--method",
                  frequency_range_hz="--f-min/--f-max", num_order="--order",
                  den_order="--order", max_order="--suggest-order", domain="--domain",
-                 delay_s="--delay", fit_delay="--delay", stable="--stable")
+                 delay_s="--delay", fit_delay="--delay", stable="--stable", start="--start")
 def fit(input_file, output, model, free, responses, sweeps, kind, method, f_min, f_max,
-        order, suggest, domain, delay, stable, curves, force):
+        order, suggest, domain, delay, stable, start, curves, force):
     """Fit a model to the measured FRFs of IN.h5, print the estimates with their 95 %
     intervals and the residuals, and write it to OUTPUT."""
     from pathlib import Path
@@ -108,6 +111,9 @@ def fit(input_file, output, model, free, responses, sweeps, kind, method, f_min,
             raise ConfigError(f"{opt} {path}: exists; use --force to replace it")
     if not Path(input_file).is_file():
         raise ConfigError(f"IN.h5 {input_file!r}: no such file")
+    starts = _starts(start)
+    if starts and model != "cd-drive":
+        raise ConfigError(f"--start {start!r}: only the cd-drive model takes start values")
     data = _datasets(input_file, sweeps)
     band = (f_min, f_max) if (f_min is not None or f_max is not None) else None
     if model == "rational":
@@ -121,7 +127,7 @@ def fit(input_file, output, model, free, responses, sweeps, kind, method, f_min,
         click.echo(f"wrote {output}")
         curve_fit, curve_response = result, response
     else:
-        result = _fit_drive(data, free, responses, kind, method, band)
+        result = _fit_drive(data, free, responses, kind, method, band, starts)
         from sinelab.identify.fit.params import write_parameter_file
 
         write_parameter_file(result, output)
@@ -135,7 +141,24 @@ def fit(input_file, output, model, free, responses, sweeps, kind, method, f_min,
         click.echo(f"wrote {curves}: {', '.join(names)}")
 
 
-def _fit_drive(data, free, responses, kind, method, band):
+def _starts(text: str | None) -> dict[str, float]:
+    """``--start NAME=VALUE,...`` as a mapping (values > 0 are checked by the fits)."""
+    from sinelab.data.errors import ConfigError
+
+    out: dict[str, float] = {}
+    for item in _split(text):
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise ConfigError(f"--start {text!r}: {item!r} is not NAME=VALUE (e.g. "
+                              "alpha=5,delta=2e-8)") from None
+    return out
+
+
+def _fit_drive(data, free, responses, kind, method, band, starts=None):
     from sinelab.data.errors import ConfigError
 
     names = _split(free)
@@ -147,20 +170,27 @@ def _fit_drive(data, free, responses, kind, method, band):
                           f"parameter; allowed: {', '.join(PLANT + NONLINEAR)}")
     plant = tuple(n for n in names if n in PLANT)
     nonlin = tuple(n for n in names if n in NONLINEAR)
+    starts = dict(starts or {})
+    stray = [k for k in starts if k not in names]
+    if stray:
+        raise ConfigError(f"--start {stray[0]}=...: not a free parameter; free: "
+                          f"{', '.join(names)}")
     result = None
     if plant:
         from sinelab.identify.fit.plant import fit_model
 
         rs = tuple(r for r in responses if r != "C") or None
         result = fit_model(data, model="cd-drive", free=plant, responses=rs, kind=kind,
-                           frequency_range_hz=band)
+                           frequency_range_hz=band,
+                           start={k: v for k, v in starts.items() if k in plant} or None)
         click.echo(result.table())
     if nonlin:
         from sinelab.identify.fit.deadzone import fit_nonlinearity
 
         params = result.values() if result is not None else None
         nl = fit_nonlinearity(data, free=nonlin, response="C", method=method, kind=kind,
-                              parameters=params)
+                              parameters=params,
+                              start={k: v for k, v in starts.items() if k in nonlin} or None)
         click.echo(nl.table())
         result = nl if result is None else _merge(result, nl)
     return result

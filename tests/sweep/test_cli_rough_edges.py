@@ -1,0 +1,85 @@
+"""Issue 19's rough edges of the commands, each checked as a user meets it."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+from click.testing import CliRunner
+
+from sinelab.data import shipped_path
+from sinelab.sweep.cli.app import main
+
+
+def test_predicting_a_linear_system_reports_one_solution_per_point(tmp_path):
+    """`sweep predict resonance.toml` (sim:lti, no nonlinearity): a linear system has one
+    response at each frequency, so no point has "several solutions (jumps)" (the zero
+    describing function balances at every amplitude, which used to count as many); the
+    hardening loop's jump region still has three (tests/identify/test_describing.py)."""
+    out = tmp_path / "pred.h5"
+    r = CliRunner().invoke(main, ["predict", str(shipped_path("examples/resonance.toml")),
+                                  "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "several solutions" not in r.output, r.output
+    with h5py.File(out, "r") as f:
+        (g,) = f["sweeps"].values()
+        assert np.all(g["diagnostics/solutions"][()] == 1)
+
+
+def test_a_dead_zone_fit_on_a_campaign_takes_its_start_from_the_command_line(tmp_path):
+    """A campaign of the drive at alpha = 0 and 10: a dead-zone fit of all its sweeps
+    starts from the first sweep's alpha = 0 and is refused, the message naming --start;
+    `--start alpha=5,delta=2e-8` with `--sweep` given twice (the alpha = 10 sweeps) finds
+    the simulated truth (alpha = 10, delta = 20 nm) within its 95 % intervals, widened to
+    1 % for the model's own discretisation."""
+    import re
+
+    from sinelab.sweep.campaign.run import run_campaign
+    from sinelab.sweep.campaign.spec import load_campaign
+
+    camp = tmp_path / "levels.toml"
+    base = shipped_path("examples/cd-nominal-3mN.toml").as_posix()
+    camp.write_text(f'name = "lv"\nbase = "{base}"\n[grid]\n'
+                    '"excitation.amplitude" = [1e-3, 9e-3]\n"instrument.alpha" = [0.0, 10.0]\n'
+                    '"frequencies.points" = [24]\n')
+    out = tmp_path / "lv.h5"
+    run_campaign(load_campaign(camp), out)
+    runner = CliRunner()
+    r = runner.invoke(main, ["fit", str(out), "--free", "alpha,delta", "-o",
+                             str(tmp_path / "a.toml")])
+    assert r.exit_code == 2 and "--start" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1, r.output
+    names = ["amplitude-0.001_alpha-10_points-24", "amplitude-0.009_alpha-10_points-24"]
+    r = runner.invoke(main, ["fit", str(out), "--free", "alpha,delta", "--start",
+                             "alpha=5,delta=2e-8", "-o", str(tmp_path / "b.toml"),
+                             *sum((["--sweep", n] for n in names), [])])
+    assert r.exit_code == 0, r.output
+    assert "of 2 sweep(s)" in r.output, r.output
+    rows = {m[0]: (float(m[1]), float(m[2]), float(m[3])) for m in re.findall(
+        r"^(alpha|delta)\s+(\S+)\s+\S+\s+\[\s*(\S+),\s*(\S+)\]", r.output, re.M)}
+    for name, truth in (("alpha", 10.0), ("delta", 2e-8)):
+        est, lo, hi = rows[name]
+        assert lo - 0.01 * truth <= truth <= hi + 0.01 * truth, (name, rows)
+    bad = runner.invoke(main, ["fit", str(out), "--free", "alpha", "--start", "alpha5",
+                               "-o", str(tmp_path / "c.toml")])
+    assert bad.exit_code == 2 and "NAME=VALUE" in bad.output, bad.output
+
+
+def test_a_campaign_base_is_looked_for_beside_the_campaign_file(tmp_path, monkeypatch):
+    """The README's campaign names `base = "cd-nominal-3mN.toml"`: written into a folder
+    without that file, `sweep campaign` says where it looked (the campaign file's folder)
+    and where the shipped config of that name is, in one line, exit 2, no output file;
+    the shipped data/campaigns/levels.toml loads from any working directory."""
+    from sinelab.sweep.campaign.spec import load_campaign
+
+    camp = tmp_path / "levels.toml"
+    camp.write_text('name = "levels"\nbase = "cd-nominal-3mN.toml"\n[grid]\n'
+                    '"excitation.amplitude" = [1e-3, 3e-3]\n')
+    monkeypatch.chdir(tmp_path.parent)
+    r = CliRunner().invoke(main, ["campaign", str(camp), "-o", str(tmp_path / "lv.h5")])
+    assert r.exit_code == 2, r.output
+    line = r.output.strip()
+    assert "\n" not in line and str(tmp_path.resolve()) in line, line
+    assert str(shipped_path("examples/cd-nominal-3mN.toml")) in line, line
+    assert not (tmp_path / "lv.h5").exists()
+    shipped = load_campaign(shipped_path("campaigns/levels.toml"))
+    assert len(shipped.variants) == 6
