@@ -137,3 +137,22 @@ def test_every_name_the_readme_shows_imports():
         except (ImportError, AttributeError) as exc:
             missing.append(f"{n}: {exc}")
     assert missing == []
+
+
+def test_every_code_package_is_listed_for_the_wheel():
+    """A non-editable install ships only the packages pyproject.toml lists: every folder
+    with an ``__init__.py`` under the code folders (and every data folder of TOML files)
+    must be there, or a wheel install would miss it while the editable one works."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(cfg["packages"])
+    found = set()
+    for name, folder in cfg["package-dir"].items():
+        for init in (root / folder).rglob("__init__.py"):
+            rel = init.parent.relative_to(root / folder).parts
+            found.add(".".join((name, *rel)))
+    assert found <= listed, f"not listed in pyproject.toml packages: {sorted(found - listed)}"
+    assert listed <= found | {p for p in listed if (root / p.replace("sinelab.", "").replace(
+        ".", "/")).is_dir()}, sorted(listed - found)

@@ -183,32 +183,66 @@ def show(file):
                    f"{d['model_kind']} model  {d['created_utc']}")
 
 
+#: how ``export`` names the formats in its line
+FORMAT_TITLES = {"csv": "CSV", "mat": "MATLAB 5 .mat", "uff": "UFF 58b",
+                 "netcdf": "netCDF"}
+
+
 @click.command()
 @click.argument("file")
-@click.option("--sweep", "sweep_name", default=None, help="Sweep to export (needed when the file holds several).")
-@click.option("-o", "--output", required=True, help="CSV file to write.")
-@click.option("--uncertainty", is_flag=True, help="Add R_u, R_mag_db_u and R_phase_deg_u columns.")
-@parameter_flags(output="--output", name="--sweep")
-def export(file, sweep_name, output, uncertainty):
-    """Export one sweep's responses to CSV: frequency_hz, R_re, R_im, R_mag_db, R_phase_deg."""
-    from sinelab.data.store import read_sweep
+@click.option("-o", "--output", required=True,
+              help="File to write; its suffix picks the format: .csv, .mat, .uff or .unv, .nc.")
+@click.option("--format", "fmt", default=None, metavar="FORMAT",
+              help="csv, mat, uff or netcdf, whatever the suffix of --output.")
+@click.option("--sweep", "sweeps", multiple=True,
+              help="Sweep to export; repeat for several (default: all; a CSV holds one).")
+@click.option("--uncertainty", is_flag=True,
+              help="CSV: add R_u, R_mag_db_u and R_phase_deg_u columns; UFF: add a real "
+                   "record R_u per response (a .mat or .nc always has them).")
+@parameter_flags(path="--output", output="--output", fmt="--format", name="--sweep",
+                 uncertainty="--uncertainty")
+def export(file, output, fmt, sweeps, uncertainty):
+    """Export the sweeps of FILE to OUTPUT, in frequency order.
 
-    ds = read_sweep(file, sweep_name).by_frequency()   # auto resolution: stored as measured
-    import pandas as pd
+    \b
+    .csv  one sweep (name it with --sweep when FILE holds several): frequency_hz, then per
+          response R: R_re, R_im, R_mag_db, R_phase_deg
+    .mat  MATLAB 5 file: one sweep's variables at top level, for
+          frd(H, frequency_hz, 'FrequencyUnit', 'Hz'): frequency_hz, each response and
+          its R_u, settled, flags, <channel>_phasor with harmonic_orders, amplitude,
+          units, responses, names, config, sweep_name; several sweeps: a struct
+          sweeps.<name> each (names made MATLAB identifiers, the table in `names`)
+    .uff  universal file (also .unv): a dataset 58 (binary 58b, double) per response of
+          every sweep, function type 4 (FRF), frequency in Hz, id1 = sweep/response
+    .nc   netCDF (xarray), every sweep
+    """
+    from pathlib import Path
 
-    cols = {"frequency_hz": ds.frequency_hz}
-    for r in ds.responses.values():
-        cols[f"{r.name}_re"] = r.value.real
-        cols[f"{r.name}_im"] = r.value.imag
-        cols[f"{r.name}_mag_db"] = r.mag_db
-        cols[f"{r.name}_phase_deg"] = r.phase_deg
-        if uncertainty:
-            cols[f"{r.name}_u"] = r.uncertainty
-            cols[f"{r.name}_mag_db_u"] = r.mag_db_uncertainty
-            cols[f"{r.name}_phase_deg_u"] = r.phase_deg_uncertainty
-    _write_atomic(output, lambda path: pd.DataFrame(cols).to_csv(path, index=False,
-                                                                 float_format="%.10g"))
-    click.echo(f"wrote {len(ds)} points of {ds.name} to {output}")
+    from sinelab.data.errors import ConfigError
+    from sinelab.data.export import export as write, format_for
+    from sinelab.data.store import Store
+
+    kind = format_for(output, fmt)
+    if Path(output).resolve() == Path(file).resolve():
+        raise ConfigError(f"--output {output}: is FILE itself; choose another file")
+    with Store(file, "r") as s:
+        names = list(dict.fromkeys(sweeps)) or s.names()
+        if not names:
+            s.read()   # raises: the file holds no sweeps
+        if kind == "csv" and len(names) != 1:
+            held = (f"{len(names)} sweeps given" if sweeps
+                    else f"{file} holds {len(names)} sweeps")
+            raise ConfigError(f"--sweep: {held} ({', '.join(names)}) and a CSV file holds "
+                              "one: give --sweep once, or export to .mat, .uff or .nc")
+        datasets = [s.read(n) for n in names]   # an unknown name: refused, sweeps listed
+    write(datasets, output, kind, uncertainty=uncertainty)
+    points = sum(len(ds) for ds in datasets)
+    if kind == "csv":
+        click.echo(f"wrote {points} points of {datasets[0].name} to {output}")
+    else:
+        what = (datasets[0].name if len(datasets) == 1
+                else f"{len(datasets)} sweeps ({', '.join(names)})")
+        click.echo(f"wrote {points} points of {what} to {output} ({FORMAT_TITLES[kind]})")
 
 
 @click.command()
@@ -272,7 +306,7 @@ def simulate_command(config, output, plot_path, append, force):
 @click.command()
 @click.option("-o", "--output-dir", default="sinelab-demo", show_default=True,
               help="Folder for demo.h5 and demo-bode.png.")
-def demo(output_dir):
+def demo(output_dir, quiet=False):
     """Measure the built-in simulated system and plot it: the whole chain in one command."""
     from pathlib import Path
 
@@ -288,7 +322,7 @@ def demo(output_dir):
     out.mkdir(parents=True, exist_ok=True)
     h5 = out / "demo.h5"
     click.echo(f"measuring {cfg.name}: {cfg.description}")
-    stats = _measure(cfg, h5, force=True)
+    stats = _measure(cfg, h5, force=True, quiet=quiet)   # quiet: -q (sinelab.sweep.cli.app)
     ds = read_sweep(h5)
     png = out / "demo-bode.png"
     save_bode([ds], png, write=_write_atomic)
