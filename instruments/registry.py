@@ -105,3 +105,36 @@ def open_instrument(config: Mapping[str, Any]) -> Instrument:
         Unknown kind or a bad backend key; the message names the key.
     """
     return KINDS[_kind(config)](config)
+
+
+def check_instrument(config: Mapping[str, Any]) -> Instrument:
+    """Validate an ``[instrument]`` table as :func:`open_instrument` would, opening no
+    hardware (``sweep plan``, the dry run): a simulated kind is built (its model checked:
+    unknown keys, wrong types, an unstable system); a sound card or DAQ table is checked
+    key by key, and the result only describes its channels (``kind``, ``sample_rate_hz``,
+    ``channels``, ``outputs``; it plays nothing, ``close`` does nothing). The device
+    itself (is it there, has it the channels) is checked when it is opened.
+
+    Use it as a context manager, like an opened instrument.
+    """
+    kind = _kind(config)
+    if kind == "soundcard":
+        from sinelab.instruments.soundcard import SoundCard
+
+        return SoundCard.from_config(config, open_device=False)
+    if kind == "daq":
+        from sinelab.instruments.base import Channel, InstrumentBase
+        from sinelab.instruments.daq_config import DAQConfig
+
+        cfg = DAQConfig.from_table(config)
+        described = InstrumentBase()
+        described.kind = "daq"
+        described.sample_rate_hz = float(cfg.sample_rate_hz)
+        described.outputs = tuple(Channel(o.name, o.units, f"{cfg.device}/{o.channel}",
+                                          o.full_scale) for o in cfg.outputs)
+        described.channels = tuple(Channel(i.name, i.units, f"{cfg.device}/{i.channel}",
+                                           i.full_scale) for i in cfg.inputs)
+        described.reference = cfg.reference
+        return described
+    return open_instrument(config)
+

@@ -46,6 +46,7 @@ at close.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import threading
@@ -57,6 +58,8 @@ from sinelab.data.errors import ConfigError
 from sinelab.data.validate import Section, check_name
 
 from sinelab.instruments.base import Channel, InstrumentBase, InstrumentError, InstrumentUnavailable, Record
+
+log = logging.getLogger(__name__)
 
 #: the digital full scale of a sound card's samples
 FULL_SCALE = 1.0
@@ -121,7 +124,8 @@ class SoundCard(InstrumentBase):
 
     def __init__(self, *, device, sample_rate_hz: float, output: int, inputs, reference=None,
                  loopback_output: int | None = None, blocksize: int = 0,
-                 freewheel: bool = False, lead_s: float = 0.1, jack_server: str | None = None):
+                 freewheel: bool = False, lead_s: float = 0.1, jack_server: str | None = None,
+                 open_device: bool = True):
         self.sample_rate_hz = float(sample_rate_hz)
         self.device = device
         self.output_channel = int(output)
@@ -152,6 +156,8 @@ class SoundCard(InstrumentBase):
         self.latency_samples = 0
         self.record_delay_samples = 0
         self._lead = max(int(round(lead_s * self.sample_rate_hz)), 2 * max(self.blocksize, 256))
+        if not open_device:   # a description of the config (sweep plan): no stream
+            return
         try:
             self._open()
         except BaseException:
@@ -160,7 +166,10 @@ class SoundCard(InstrumentBase):
 
     # -- configuration --------------------------------------------------------------------
     @classmethod
-    def from_config(cls, config: Mapping[str, Any]) -> "SoundCard":
+    def from_config(cls, config: Mapping[str, Any], *, open_device: bool = True) -> "SoundCard":
+        """Validate the ``[instrument]`` table and open the device; with ``open_device``
+        False only validate it: the result describes the channels and opens nothing (its
+        ``close`` does nothing), as ``sweep plan`` needs."""
         sec = Section(config, "instrument")
         sec.string("kind")
         device = sec.raw("device")
@@ -193,7 +202,8 @@ class SoundCard(InstrumentBase):
         sec.finish()
         return cls(device=device, sample_rate_hz=rate, output=output, inputs=inputs,
                    reference=reference, loopback_output=loop, blocksize=blocksize,
-                   freewheel=freewheel, lead_s=lead_s, jack_server=server)
+                   freewheel=freewheel, lead_s=lead_s, jack_server=server,
+                   open_device=open_device)
 
     # -- the stream ----------------------------------------------------------------------------
     def _find_device(self, sd):
@@ -245,6 +255,11 @@ class SoundCard(InstrumentBase):
                 self._freewheeling = True
         self.latency_samples = self._measure_latency()
         self.record_delay_samples = self.latency_samples + self._lead
+        log.info("sound card %r (%s): round-trip latency %d samples (%.4g ms at %g Hz); "
+                 "records answer the excitation %d samples earlier (latency + lead)",
+                 self._device_name, self._hostapi, self.latency_samples,
+                 1e3 * self.latency_samples / self.sample_rate_hz, self.sample_rate_hz,
+                 self.record_delay_samples)
 
     def _set_freewheel(self, on: bool) -> None:
         try:
@@ -365,6 +380,8 @@ class SoundCard(InstrumentBase):
         xc = np.fft.irfft(np.fft.rfft(rec, nfft) * np.conj(np.fft.rfft(burst, nfft)), nfft)
         lag = int(np.argmax(np.abs(xc[:longest])))
         peak = abs(xc[lag]) / float(burst @ burst)
+        log.debug("latency burst: correlation peak %.3g of the played level at lag %d",
+                  peak, lag)
         if peak < 0.05:
             raise InstrumentError(
                 f"instrument.device = {self.device!r}: the latency burst on output "
@@ -420,6 +437,11 @@ class SoundCard(InstrumentBase):
                 "counts": dict(self.counts)}
 
     def close(self) -> None:
+        if self._stream is not None and any(self.counts.values()):   # once, at the first close
+            log.warning("sound card %r: %d input overflows, %d output underflows, %d clipped "
+                        "blocks while open", getattr(self, "_device_name", self.device),
+                        self.counts["input_overflow"], self.counts["output_underflow"],
+                        self.counts["clipped_blocks"])
         with self._cond:
             self._closing = True
             self._freewheeling = False

@@ -90,11 +90,20 @@ def run(config, output, append, force, quiet):
 @click.argument("config")
 @click.option("--points/--no-points", default=True, help="List every point (default) or totals only.")
 def plan(config, points):
-    """Print the plan of CONFIG and its estimated measurement time, without measuring."""
+    """Print the plan of CONFIG and its estimated measurement time, without measuring.
+
+    The dry run: everything `sweep run` would refuse for the config is refused here too
+    (the instrument's keys and model included), but no hardware is opened."""
+    from sinelab.instruments.registry import check_instrument
     from sinelab.sweep.config import load_config
+    from sinelab.sweep.measure import layout_for
+    from sinelab.sweep.scheduler import check_plans
 
     cfg = load_config(config)
     plans = cfg.plans()
+    with check_instrument(cfg.instrument) as inst:
+        check_plans(inst, plans, cfg.responses)
+        layout_for(inst, cfg)
     click.echo(f"{cfg.name}: {cfg.instrument.get('kind')} at {cfg.sample_rate_hz:g} Hz, "
                f"excitation {cfg.excitation_channel!r}, settling {cfg.settling.mode} "
                f"(tolerance {cfg.settling.tolerance:g}), {cfg.integration.harmonics} harmonics")

@@ -83,3 +83,62 @@ def test_a_campaign_base_is_looked_for_beside_the_campaign_file(tmp_path, monkey
     assert not (tmp_path / "lv.h5").exists()
     shipped = load_campaign(shipped_path("campaigns/levels.toml"))
     assert len(shipped.variants) == 6
+
+
+LTI = """name = "dry"
+[instrument]
+kind = "sim:lti"
+sample_rate_hz = 48000.0
+numerator = [1.0]
+denominator = DEN
+EXTRA
+[excitation]
+channel = "x"
+amplitude = 0.1
+[frequencies]
+start_hz = 10.0
+stop_hz = 1000.0
+points = 10
+[responses]
+H = "RESP"
+"""
+
+
+def _config(tmp_path, den="[1.0, 10.0]", extra="", resp="y/x"):
+    p = tmp_path / "dry.toml"
+    p.write_text(LTI.replace("DEN", den).replace("EXTRA", extra).replace("RESP", resp))
+    return p
+
+
+def test_plan_refuses_what_run_refuses_with_the_same_line(tmp_path):
+    """`sweep plan` is the dry run: an unknown instrument key, a wrong type, an unstable
+    system and a response of a channel the instrument does not record are refused by
+    `plan` with exactly the line `run` gives (exit 2), and `run` writes no file."""
+    runner = CliRunner()
+    cases = [dict(extra="bogus = 3"), dict(extra='noise_rms = "loud"'),
+             dict(den="[1.0, -10.0]"), dict(resp="q/x")]
+    for case in cases:
+        cfg = _config(tmp_path, **case)
+        plan = runner.invoke(main, ["plan", str(cfg)])
+        run = runner.invoke(main, ["run", str(cfg), "-o", str(tmp_path / "o.h5")])
+        assert plan.exit_code == run.exit_code == 2, (case, plan.output, run.output)
+        assert plan.output.strip() == run.output.strip(), (case, plan.output, run.output)
+        assert len(plan.output.strip().splitlines()) == 1, plan.output
+        assert not (tmp_path / "o.h5").exists()
+    ok = runner.invoke(main, ["plan", str(_config(tmp_path))])
+    assert ok.exit_code == 0 and "10 points" in ok.output, ok.output
+
+
+def test_plan_of_hardware_configs_opens_no_device(tmp_path):
+    """The shipped sound-card and DAQ configs plan on a machine with neither the device
+    nor its driver (their keys are checked; no stream is opened); a bad key of either is
+    refused by plan."""
+    runner = CliRunner()
+    for name in ("soundcard-loopback.toml", "daq-example.toml"):
+        r = runner.invoke(main, ["plan", str(shipped_path(f"examples/{name}"))])
+        assert r.exit_code == 0, (name, r.output)
+        text = shipped_path(f"examples/{name}").read_text()
+        bad = tmp_path / name
+        bad.write_text(text.replace("[instrument]", "[instrument]\nbogus_key = 1", 1))
+        r = runner.invoke(main, ["plan", str(bad)])
+        assert r.exit_code == 2 and "bogus_key" in r.output, (name, r.output)
