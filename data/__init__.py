@@ -14,9 +14,18 @@ The ground floor of sinelab (it imports nothing of sinelab above it):
 
 The shipped files (example sweep configs in ``examples/``, parameter sets in ``drives/``)
 are package data; reach them with :func:`shipped_path`.
+
+Logging: every module logs to ``logging.getLogger(__name__)``, under the ``"sinelab"``
+logger, which has a ``NullHandler`` (the library convention: nothing is printed unless the
+application configures logging, e.g. ``logging.basicConfig(level=logging.INFO)``, or
+``sweep -v``).
 """
 
+import logging as _logging
 from importlib import resources as _resources
+
+# every sinelab module imports sinelab.data (its errors) first: the one place for it
+_logging.getLogger("sinelab").addHandler(_logging.NullHandler())
 
 from sinelab.data.errors import ConfigError, SinelabError, StoreError
 

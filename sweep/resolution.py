@@ -62,6 +62,7 @@ predictions.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from dataclasses import replace
@@ -72,6 +73,8 @@ import numpy as np
 from sinelab.data.errors import ConfigError
 from sinelab.data.frf import FRFPoint, ResponseSpec
 from sinelab.sweep.plan import PointPlan, Resolution, SweepPlan
+
+log = logging.getLogger(__name__)
 
 #: the per-point marker of auto sweeps (``SweepLayout.extra``): how each point was placed
 PLACEMENT_EXTRA = (("placement", "str", ""),)
@@ -202,6 +205,8 @@ class Inserting(_Walker):
         super().__init__(grid_hz, resolution)
         self.queue: deque = deque((float(f), "grid", i) for i, f in enumerate(self.grid))
         self._grid_left = len(self.queue)
+        #: refinement passes planned so far (each bisects the intervals beyond the limits)
+        self.passes = 0
 
     def replay(self, frequency_hz, value, uncertainty, placement: str) -> None:
         """Take in a point measured before (a resumed sweep), in measured order: where
@@ -280,11 +285,20 @@ class Inserting(_Walker):
     def _plan_pass(self) -> None:
         budget = self.res.max_points - self.count
         if budget <= 0 or self.count < 2:
+            if budget <= 0:
+                log.info("auto resolution: max_points = %d reached after %d refinement "
+                         "pass(es)", self.res.max_points, self.passes)
             return
         xa, xb, score = self.scores()
         cand = np.flatnonzero((score > 1.0) & self._splittable(xa, xb))
         if cand.size == 0:
+            log.info("auto resolution: done after %d refinement pass(es), %d points",
+                     self.passes, self.count)
             return
+        self.passes += 1
+        log.info("auto resolution pass %d: splitting %d of %d intervals (beyond the "
+                 "limits); %d points so far, at most %d", self.passes,
+                 min(cand.size, budget), xa.size, self.count, self.res.max_points)
         if cand.size > budget:
             cand = cand[np.argsort(-score[cand], kind="stable")[:budget]]
         mids = np.exp(0.5 * (xa[cand] + xb[cand]))

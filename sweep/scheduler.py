@@ -28,6 +28,7 @@ absent on the simulators):
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections import deque
@@ -49,6 +50,8 @@ from sinelab.sweep.plan import PointPlan, SweepPlan, floor_samples, ramp_blocks_
 from sinelab.sweep.resolution import Placement, check_resolution, glide_blocks
 from sinelab.sweep.uncertainty import point_uncertainty, residual_uncertainty
 
+
+log = logging.getLogger(__name__)
 
 #: most repetitions of a point whose record a repeat flag invalidated
 MAX_REPEATS = 3
@@ -415,7 +418,14 @@ class Engine:
         while repeats < MAX_REPEATS and any(point.flags.get(f) for f in self.repeat_flags):
             repeats += 1
             self.stats.repeats += 1
+            log.warning("%s: point %d at %.6g Hz: stream fault (%s), measuring it again "
+                        "(repeat %d of at most %d)", plan.name, p.index + 1, p.frequency_hz,
+                        ", ".join(f for f in self.repeat_flags if point.flags.get(f)),
+                        repeats, MAX_REPEATS)
             point = self.measure_point(plan, p)
+        if repeats and any(point.flags.get(f) for f in self.repeat_flags):
+            log.warning("%s: point %d at %.6g Hz: still a stream fault after %d repeats; "
+                        "stored flagged", plan.name, p.index + 1, p.frequency_hz, repeats)
         return point, repeats
 
     def measure_levelled(self, plan: SweepPlan, p: PointPlan) -> FRFPoint:
@@ -454,8 +464,21 @@ class Engine:
             if nxt is None:
                 unreached = True
                 break
+            log.debug("%s: point %d at %.6g Hz: level |%s| = %.4g (target %.4g) at amplitude "
+                      "%.4g, adjusting to %.4g", plan.name, p.index + 1, p.frequency_hz,
+                      level.channel, m, level.target, a, nxt)
             self.transition(plan, p, a, nxt)
             a = nxt
+        if unreached:
+            why = (f"at the cap {ctl.cap:.4g}" if a >= ctl.cap * (1.0 - 1e-12)
+                   else f"after {len(tried) - 1} adjustments (level.max_iterations)")
+            log.warning("%s: point %d at %.6g Hz: level not reached (%s): |%s| = %.4g, target "
+                        "%.4g +- %.2g%%, amplitude %.4g; flagged %s", plan.name, p.index + 1,
+                        p.frequency_hz, why, level.channel, m, level.target,
+                        100.0 * level.tolerance, a, LEVEL_FLAG)
+        elif len(tried) > 1:
+            log.debug("%s: point %d at %.6g Hz: level reached after %d adjustment(s), amplitude "
+                      "%.4g", plan.name, p.index + 1, p.frequency_hz, len(tried) - 1, a)
         ctl.learn(a, m, p.frequency_hz)
         extra = {**point.extra, "level_iterations": len(tried) - 1,
                  "level_s": final_s - start_s}
@@ -522,10 +545,20 @@ class Engine:
             if not faulty or attempt == MAX_REPEATS:
                 break
             self.stats.floor_repeats += 1
+            log.warning("noise floor: stream fault, recording it again (repeat %d of at most "
+                        "%d)", attempt + 1, MAX_REPEATS)
         self.floor_faulty = faulty
         if faulty:
+            log.warning("noise floor: still a stream fault after %d repeats: the run goes "
+                        "without a noise floor", MAX_REPEATS)
             return None
-        return NoiseFloor(np.concatenate(parts, axis=1), fs, self.channels)
+        record = np.concatenate(parts, axis=1)
+        if log.isEnabledFor(logging.INFO):
+            rms = np.sqrt(np.mean(record ** 2, axis=1))
+            log.info("noise floor recorded: %.4g s (%d samples at %g Hz) with the excitation "
+                     "at zero; rms %s", samples / fs, samples, fs,
+                     ", ".join(f"{c} {r:.3g}" for c, r in zip(self.channels, rms)))
+        return NoiseFloor(record, fs, self.channels)
 
     # -- whole runs ----------------------------------------------------------------------
     def run(self, plans: Sequence[SweepPlan], sink: Sink,
@@ -551,6 +584,12 @@ class Engine:
                 sink.begin(plan)
                 self.stats.sweeps.append(plan.name)
                 status = "partial"
+                start = (self.stats.points, self.stats.unsettled)
+                log.info("%s: sweep %s, %d planned points, %.6g..%.6g Hz%s", plan.name,
+                         plan.direction, len(plan.points),
+                         min(q.frequency_hz for q in plan.points),
+                         max(q.frequency_hz for q in plan.points),
+                         ", auto resolution" if plan.resolution.auto else "")
                 try:
                     if i == 0 and floor_n:
                         self.floor = self.record_floor(plan, floor_n)
@@ -568,6 +607,7 @@ class Engine:
                             self.glide(plan, f_last, p)
                         f_last = p.frequency_hz
                         point = placement.measured(p, self._measure_valid(plan, p))
+                        _log_point(plan, p, point)
                         sink.point(plan, point)
                         self.stats.points += 1
                         self.stats.unsettled += not point.settled
@@ -584,7 +624,14 @@ class Engine:
                     gaps = placement.unresolved
                     self.stats.unresolved += len(gaps)
                     self.stats.unresolved_hz.extend((plan.name, a, b) for a, b in gaps)
+                    if gaps:
+                        log.warning("%s: auto resolution left %d interval(s) changing by more "
+                                    "than the limits: %s%s", plan.name, len(gaps),
+                                    ", ".join(f"{a:.6g}-{b:.6g} Hz" for a, b in gaps[:10]),
+                                    f" and {len(gaps) - 10} more" if len(gaps) > 10 else "")
                     status = "complete"
+                    log.info("%s: sweep complete, %d points, %d unsettled", plan.name,
+                             self.stats.points - start[0], self.stats.unsettled - start[1])
                 finally:
                     sink.end(plan, status)
         finally:
@@ -599,3 +646,26 @@ class Engine:
                     pass
             self.stats.wall_s += time.perf_counter() - t_start
         return self.stats
+
+
+def _log_point(plan: SweepPlan, p: PointPlan, point: FRFPoint) -> None:
+    """One measured point on the ``sinelab.sweep.scheduler`` logger: its line at DEBUG; an
+    unsettled point and an instrument's flags at WARNING, ``excess_scatter`` at INFO (the
+    level flag is logged where the level is decided)."""
+    if log.isEnabledFor(logging.DEBUG):
+        placed = point.extra.get("placement")
+        log.debug("%s: point %d at %.6g Hz%s: settled %s, transient %.2g, settle %.4g s, "
+                  "integration %.4g s", plan.name, p.index + 1, p.frequency_hz,
+                  f" ({placed})" if placed else "", point.settled, point.transient,
+                  point.settle_s, point.integration_s)
+    if not point.settled:
+        log.warning("%s: point %d at %.6g Hz not settled within settling.max_s (%s): "
+                    "estimated transient %.2g", plan.name, p.index + 1, p.frequency_hz,
+                    point.reason or "unknown", point.transient)
+    fired = [k for k, v in point.flags.items() if v and k not in ("excess_scatter", LEVEL_FLAG)]
+    if fired:
+        log.warning("%s: point %d at %.6g Hz flagged %s", plan.name, p.index + 1,
+                    p.frequency_hz, ", ".join(fired))
+    if point.flags.get("excess_scatter"):
+        log.info("%s: point %d at %.6g Hz scatters more than the noise floor explains "
+                 "(excess_scatter)", plan.name, p.index + 1, p.frequency_hz)

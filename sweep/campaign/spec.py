@@ -124,11 +124,12 @@ def campaign_from_table(table: Mapping[str, Any], *, source: str = "",
         if not base_path.is_file():
             where = (f"relative to the campaign file, in {path.parent.resolve()}"
                      if path is not None else "relative to the working directory")
-            hint = ""
-            shipped = shipped_path(f"examples/{Path(base).name}")
-            if shipped.is_file():
-                hint = f"; a shipped config of that name is {shipped}"
-            raise ConfigError(f"base = {base!r}: no such sweep config {base_path} (looked "
+            try:
+                hint = (f"; a shipped config of that name is "
+                        f"{shipped_path(f'examples/{Path(base).name}')}")
+            except ConfigError:
+                hint = ""
+            raise ConfigError(f"base = {base!r}: no such config file {base_path} (looked "
                               f"{where}){hint}")
         base_table, _ = read_toml(base_path)
     elif isinstance(base, Mapping):

@@ -15,9 +15,30 @@ table the command declared by :func:`~sinelab.sweep.cli.flags.parameter_flags`).
 during a measurement keeps the completed points (the sweep is marked partial) and exits
 with status 130. Heavy modules (numpy, scipy, numba, h5py, matplotlib) are imported inside
 the commands, so ``sweep --help`` stays fast.
+
+Every command, and the group (``sweep -v run ...``), takes ``-v/--verbose`` and
+``-q/--quiet``, added here to each registered command (:func:`with_verbosity`):
+
+* ``-v`` logs the ``"sinelab"`` logger at INFO on stderr (the noise floor, each sweep, the
+  sound card's latency, repeats after a stream fault, flags, level adjustments, auto
+  resolution's passes, unsettled points); ``-vv`` at DEBUG (a line per point). Without
+  ``-v`` nothing is logged (the library's ``NullHandler``): the command's own lines say it.
+* ``-q`` drops the progress lines (a command's own ``-q``, as ``run``, ``campaign`` and
+  ``dropout`` had: the command gets ``quiet=True``; so do ``demo`` and ``reproduce``); the
+  result lines and notes stay. ``-qq`` prints nothing but errors: the command's standard
+  output is discarded too (the files are written all the same).
+
+``-v`` and ``-q`` exclude each other; counts add up between the group and the command.
 """
 
 from __future__ import annotations
+
+import contextlib
+import functools
+import inspect
+import logging
+import os
+import sys
 
 import click
 
@@ -45,9 +66,89 @@ class _Group(click.Group):
             ctx.exit(2)
 
 
+#: where the group's -v / -q counts wait for the command (in ``click.Context.meta``, which
+#: the group's context shares with the command's)
+VERBOSITY_KEY = "sinelab.verbosity"
+#: the log line on stderr (``-v``)
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def _verbosity_options() -> list[click.Option]:
+    return [click.Option(["-v", "--verbose"], count=True,
+                         help="Log on stderr: -v INFO (noise floor, sweeps, warnings), -vv "
+                              "DEBUG (every point)."),
+            click.Option(["-q", "--quiet"], count=True,
+                         help="-q: no progress lines; -qq: nothing but errors.")]
+
+
+class _LogHandler(logging.StreamHandler):
+    """stderr; on a terminal it first clears the line a progress line may be on."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            if self.stream.isatty():
+                self.stream.write("\r\x1b[2K")
+        except (AttributeError, ValueError):
+            pass
+        super().emit(record)
+
+
+@contextlib.contextmanager
+def verbosity(verbose: int, quiet: int):
+    """Log the ``"sinelab"`` logger on stderr at INFO (``verbose`` 1) or DEBUG (2 or more)
+    for the duration; with ``quiet`` >= 2 discard standard output (nothing but errors).
+    The logger's level and handlers are as before afterwards."""
+    if verbose and quiet:
+        raise click.UsageError("-v/--verbose and -q/--quiet exclude each other")
+    logger = logging.getLogger("sinelab")
+    handler, level = None, logger.level
+    if verbose:
+        handler = _LogHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter(LOG_FORMAT, datefmt="%H:%M:%S"))
+        logger.setLevel(logging.INFO if verbose == 1 else logging.DEBUG)
+        logger.addHandler(handler)
+    try:
+        if quiet >= 2:
+            with open(os.devnull, "w") as sink, contextlib.redirect_stdout(sink):
+                yield
+        else:
+            yield
+    finally:
+        if handler is not None:
+            logger.removeHandler(handler)
+            logger.setLevel(level)
+
+
+def with_verbosity(command: click.Command) -> click.Command:
+    """Give ``command`` the options ``-v/--verbose`` and ``-q/--quiet`` (replacing a
+    ``-q`` of its own) and run its callback under :func:`verbosity`; a callback with a
+    ``quiet`` parameter gets ``quiet=True`` from ``-q`` on (its progress lines off)."""
+    command.params = [p for p in command.params if p.name not in ("verbose", "quiet")]
+    command.params += _verbosity_options()
+    callback = command.callback
+    takes_quiet = "quiet" in inspect.signature(callback).parameters
+
+    @functools.wraps(callback)
+    def run(*args, verbose: int = 0, quiet: int = 0, **kwargs):
+        group_v, group_q = click.get_current_context().meta.get(VERBOSITY_KEY, (0, 0))
+        verbose, quiet = verbose + group_v, quiet + group_q
+        if takes_quiet:
+            kwargs["quiet"] = quiet >= 1
+        with verbosity(verbose, quiet):
+            return callback(*args, **kwargs)
+
+    command.callback = run
+    return command
+
+
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="sinelab", prog_name="sweep")
-def main() -> None:
+@click.option("-v", "--verbose", count=True,
+              help="Log on stderr: -v INFO, -vv DEBUG (also after the command's name).")
+@click.option("-q", "--quiet", count=True,
+              help="-q: no progress lines; -qq: nothing but errors (also after the "
+                   "command's name).")
+def main(verbose: int, quiet: int) -> None:
     """sinelab: stepped-sine frequency-response measurement.
 
     Measure with `sweep run CONFIG.toml -o OUT.h5`, inspect with `sweep show`, `sweep
@@ -57,12 +158,16 @@ def main() -> None:
     sweeps; `sweep report` compares measured with predicted; `sweep reproduce
     heertjes2006` reproduces the reference paper; `sweep fit` fits models to measured
     FRFs; `sweep devices` lists sound cards and DAQ devices.
+
+    Every command takes -v (log INFO on stderr; -vv DEBUG, a line per point) and -q (no
+    progress lines; -qq nothing but errors).
     """
+    click.get_current_context().meta[VERBOSITY_KEY] = (verbose, quiet)
 
 
 for _command in (run, plan, show, export, plot, simulate_command, predict, margins,
                  dropout_command, demo, devices, campaign, fit, report, reproduce):
-    main.add_command(_command)
+    main.add_command(with_verbosity(_command))
 
 
 def entry() -> None:

@@ -278,7 +278,8 @@ def plot(file, sweeps, responses, output):
 @click.argument("config")
 @click.option("-o", "--output", required=True, help="HDF5 file to write (.h5).")
 @click.option("--plot", "plot_path", default=None,
-              help="Image of the time series (.png, .svg, .pdf; default: OUTPUT with .png).")
+              help="Image of the time series (.png, .svg, .pdf; default: OUTPUT with .png, "
+                   "or OUTPUT-NAME.png with --append, NAME the simulation's).")
 @click.option("--append", is_flag=True, help="Add the simulation to an existing sinelab file.")
 @click.option("--force", is_flag=True, help="Replace an existing output file.")
 @parameter_flags(**OUTPUT_FLAGS, plot_path="--plot")
@@ -295,7 +296,12 @@ def simulate_command(config, output, plot_path, append, force):
     if append and force:
         raise click.UsageError("--append and --force exclude each other")
     cfg = load_simulation_config(config)
-    png = Path(plot_path) if plot_path is not None else Path(output).with_suffix(".png")
+    # a default name never replaces another simulation's image (the overwrite rules of
+    # sinelab.sweep.cli): an appended simulation's is named after it
+    out = Path(output)
+    png = (Path(plot_path) if plot_path is not None
+           else out.with_name(f"{out.stem}-{cfg.name}.png") if append
+           else out.with_suffix(".png"))
     image_format(png, "plot_path")
     if png.resolve() == Path(output).resolve():
         raise ConfigError(f"--plot {png}: is the HDF5 output; choose another file")

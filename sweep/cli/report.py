@@ -64,7 +64,7 @@ def report(files, output, fmt, figures_dir, figure_format, tolerance_db, toleran
 @click.option("--pdf", is_flag=True, help="Also write report.pdf.")
 @parameter_flags(out_dir="--output-dir", jobs="--jobs", force="--force", points="--points",
                  dropout_points="--points")
-def reproduce(paper, output_dir, jobs, force, points, pdf):
+def reproduce(paper, output_dir, jobs, force, points, pdf, quiet=False):
     """Reproduce a paper on the simulated instruments: PAPER = heertjes2006 runs the shipped
     campaign of Heertjes et al. (2006) with its predictions, the dropout study and the time
     series, and writes report.html with the paper's figures, Table I and its numbers."""
@@ -81,6 +81,8 @@ def reproduce(paper, output_dir, jobs, force, points, pdf):
     t0 = time.perf_counter()
 
     def progress(stage, info):
+        if quiet:   # -q (sinelab.sweep.cli.app)
+            return
         if isinstance(info, dict) and info.get("event") in ("start", "resume", "reused",
                                                            "finished"):
             ev = info["event"]

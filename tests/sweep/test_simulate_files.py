@@ -295,3 +295,20 @@ def test_simulate_refusals_write_nothing(runner, tmp_path):
 def test_simulate_is_listed_in_help(runner):
     assert "simulate" in ok(invoke(runner, "--help")).stdout
     assert ok(invoke(runner, "simulate", "-h")).stdout.startswith("Usage:")
+
+
+def test_an_appended_simulation_without_plot_keeps_the_first_image(runner, tmp_path):
+    """The overwrite rules (sinelab.sweep.cli): the first simulation into OUT.h5 draws
+    OUT.png; a second one appended without --plot draws OUT-NAME.png and leaves OUT.png
+    byte for byte as it was."""
+    out = tmp_path / "sims.h5"
+    first = write(tmp_path, SHOCK_TOML)
+    ok(invoke(runner, "simulate", first, "-o", out))
+    png = tmp_path / "sims.png"
+    before = png.read_bytes()
+    second = write(tmp_path, SHOCK_TOML.replace('name = "kick"', 'name = "kick2"')
+                   .replace("amplitude = 0.01", "amplitude = 0.02"), "second.toml")
+    result = ok(invoke(runner, "simulate", second, "-o", out, "--append"))
+    assert png.read_bytes() == before
+    other = tmp_path / "sims-kick2.png"
+    assert other.read_bytes()[:8] == PNG_SIGNATURE and str(other) in result.stdout
