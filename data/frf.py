@@ -21,6 +21,7 @@ sweep read back, :class:`FRFDataset` with its :class:`ChannelData` and :class:`R
 
 from __future__ import annotations
 
+import html
 import re
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, Mapping
@@ -109,6 +110,14 @@ class ResponseSpec:
             var = (cov[i, i].real + abs(r) ** 2 * cov[j, j].real
                    - 2.0 * (np.conj(r) * cov[i, j]).real) / abs(den) ** 2
         return self.sign * r, float(np.sqrt(max(var, 0.0)))
+
+
+def _listing(items: list[str], limit: int = 6) -> str:
+    """``a, b, c`` for a repr: at most ``limit`` items, then how many more."""
+    if not items:
+        return "none"
+    more = f", ... ({len(items) - limit} more)" if len(items) > limit else ""
+    return ", ".join(items[:limit]) + more
 
 
 def parse_responses(table: Mapping[str, Any]) -> tuple[ResponseSpec, ...]:
@@ -214,6 +223,11 @@ class ChannelData:
     def fundamental(self) -> np.ndarray:
         return self.phasor[:, 0]
 
+    def __repr__(self) -> str:
+        return (f"<ChannelData {self.name!r} ({self.unit or '-'}): {self.phasor.shape[0]} "
+                f"points, {self.phasor.shape[1] if self.phasor.ndim == 2 else 1} harmonic "
+                "orders>")
+
 
 @dataclass(frozen=True, eq=False)
 class ResponseData:
@@ -242,6 +256,15 @@ class ResponseData:
     @property
     def phase_deg_uncertainty(self) -> np.ndarray:
         return np.degrees(self.uncertainty / np.sqrt(2.0) / np.abs(self.value))
+
+    def __repr__(self) -> str:
+        value = np.asarray(self.value)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            db = 20.0 * np.log10(np.abs(value))
+        db = db[np.isfinite(db)]
+        span = f", |{self.name}| {db.min():.4g}..{db.max():.4g} dB" if db.size else ""
+        return (f"<ResponseData {self.name} = {self.expression or '?'} ({self.unit or '-'}): "
+                f"{value.shape[0]} points{span}>")
 
 
 @dataclass(frozen=True, eq=False)
@@ -281,6 +304,72 @@ class FRFDataset:
 
     def __len__(self) -> int:
         return int(self.frequency_hz.shape[0])
+
+    # -- how it shows (a terminal, a notebook) ------------------------------------------
+    def _summary(self) -> dict[str, Any]:
+        """What the reprs show: counts computed from the arrays (flags: the boolean
+        diagnostics but ``settled``; only flags that fired)."""
+        f = np.asarray(self.frequency_hz, dtype=float)
+        finite = f[np.isfinite(f)]
+        d = self.diagnostics
+        flags = {k: int(np.count_nonzero(v)) for k, v in d.items()
+                 if k != "settled" and np.asarray(v).dtype == bool}
+        cfg = self.metadata.get("config")
+        freq = cfg.get("frequencies", {}) if isinstance(cfg, Mapping) else {}
+        auto = "placement" in d or (isinstance(freq, Mapping)
+                                    and freq.get("resolution") == "auto")
+        return {
+            "name": self.name, "kind": str(self.metadata.get("kind", "")),
+            "status": self.status, "points": len(self),
+            "range_hz": (float(finite.min()), float(finite.max())) if finite.size else None,
+            "responses": [(r.name, r.expression, r.unit) for r in self.responses.values()],
+            "channels": [(c.name, c.unit) for c in self.channels.values()],
+            "flags": {k: n for k, n in flags.items() if n},
+            "unsettled": (int(np.count_nonzero(~np.asarray(d["settled"], dtype=bool)))
+                          if "settled" in d else None),
+            "measured_order": bool(auto),
+        }
+
+    def __repr__(self) -> str:
+        s = self._summary()
+        span = (f"{s['range_hz'][0]:.6g}..{s['range_hz'][1]:.6g} Hz" if s["range_hz"]
+                else "no frequencies")
+        kind = f"{s['kind']}, " if s["kind"] and s["kind"] != "measurement" else ""
+        lines = [f"<FRFDataset {s['name']!r} ({kind}{s['status']}): {s['points']} points, "
+                 f"{span}"]
+        lines.append("  responses: " + _listing(
+            [f"{n} = {e or '?'} ({u or '-'})" for n, e, u in s["responses"]]))
+        lines.append("  channels: " + _listing([f"{n} ({u or '-'})" for n, u in s["channels"]]))
+        state = [] if s["unsettled"] is None else [f"{s['unsettled']} unsettled"]
+        state.append("flags: " + (", ".join(f"{k} {n}" for k, n in s["flags"].items())
+                                  or "none"))
+        if s["measured_order"]:
+            state.append("auto resolution: stored in measured order (by_frequency() sorts)")
+        lines.append("  " + "; ".join(state) + ">")
+        return "\n".join(lines)
+
+    def _repr_html_(self) -> str:
+        """A small table for Jupyter (every name escaped)."""
+        s = self._summary()
+        e = html.escape
+        span = (f"{s['range_hz'][0]:.6g} to {s['range_hz'][1]:.6g} Hz" if s["range_hz"]
+                else "none")
+        rows = [("points", str(s["points"])), ("frequency", span),
+                ("status", e(s["status"]) + (f" ({e(s['kind'])})" if s["kind"] else "")),
+                ("responses", "<br>".join(f"{e(n)} = {e(x or '?')} ({e(u or '-')})"
+                                          for n, x, u in s["responses"]) or "none"),
+                ("channels", ", ".join(f"{e(n)} ({e(u or '-')})" for n, u in s["channels"])
+                 or "none")]
+        if s["unsettled"] is not None:
+            rows.append(("unsettled", str(s["unsettled"])))
+        rows.append(("flags", ", ".join(f"{e(k)}: {n}" for k, n in s["flags"].items())
+                     or "none"))
+        if s["measured_order"]:
+            rows.append(("order", "measured order (auto resolution); by_frequency() sorts"))
+        body = "".join(f"<tr><th style=\"text-align:left\">{k}</th><td style=\"text-align:"
+                       f"left\">{v}</td></tr>" for k, v in rows)
+        return (f"<table><caption style=\"text-align:left\">FRFDataset <b>{e(s['name'])}"
+                f"</b></caption>{body}</table>")
 
     def response(self, name: str) -> ResponseData:
         try:
@@ -351,6 +440,16 @@ class FRFDataset:
                        diagnostics={k: np.asarray(v)[order]
                                     for k, v in self.diagnostics.items()},
                        covariance=None if self.covariance is None else self.covariance[order])
+
+    def to_xarray(self):
+        """The sweep as an ``xarray.Dataset`` on dimensions ``frequency_hz`` (Hz) and
+        ``harmonic``: complex responses and phasors with their standard uncertainties
+        (``H``, ``H_u``), diagnostics, flags, the sweep's attributes, every variable with
+        its ``units`` (:func:`sinelab.data.labelled.dataset_to_xarray`; needs the
+        ``netcdf`` extra)."""
+        from sinelab.data.labelled import dataset_to_xarray
+
+        return dataset_to_xarray(self)
 
     def to_dataframe(self):
         """One row per point: frequency, amplitude, every response (re, im, dB, deg, u),

@@ -71,7 +71,7 @@ def format_for(path: str | os.PathLike, fmt: str | None = None) -> str:
 
 def export(datasets: Sequence, path: str | os.PathLike, fmt: str, *,
            uncertainty: bool = False,
-           config_text: Mapping[str, str] | None = None) -> Path:
+           config_text: Mapping[str, str] | None = None, campaign=None) -> Path:
     """Write ``datasets`` (:class:`~sinelab.data.frf.FRFDataset`, each sorted by frequency
     first, :meth:`~sinelab.data.frf.FRFDataset.by_frequency`) to ``path`` as ``fmt``.
 
@@ -89,6 +89,10 @@ def export(datasets: Sequence, path: str | os.PathLike, fmt: str, *,
     config_text : mapping of str to str, optional
         The config TOML of each sweep by name, for the .mat file's ``config``; default
         each dataset's ``metadata["config_toml"]``.
+    campaign : CampaignRecord or path-like, optional
+        netcdf: the campaign the sweeps belong to; the file then also holds them stacked
+        along its parameters (group ``/campaign``,
+        :func:`sinelab.data.export.netcdf.write_netcdf`).
 
     Returns
     -------
@@ -122,5 +126,5 @@ def export(datasets: Sequence, path: str | os.PathLike, fmt: str, *,
     else:
         from sinelab.data.export.netcdf import write_netcdf
 
-        write_netcdf(datasets, path)
+        write_netcdf(datasets, path, campaign=campaign)
     return Path(path)

@@ -244,7 +244,16 @@ def export(file, output, fmt, sweeps, uncertainty):
             raise ConfigError(f"--sweep: {held} ({', '.join(names)}) and a CSV file holds "
                               "one: give --sweep once, or export to .mat, .uff or .nc")
         datasets = [s.read(n) for n in names]   # an unknown name: refused, sweeps listed
-    write(datasets, output, kind, uncertainty=uncertainty)
+        # a whole campaign to netCDF: its sweeps stacked along the parameters too
+        campaign = s.read_campaign() if kind == "netcdf" and not sweeps else None
+    try:
+        write(datasets, output, kind, uncertainty=uncertainty, campaign=campaign)
+    except ConfigError as e:
+        if campaign is None:
+            raise
+        write(datasets, output, kind, uncertainty=uncertainty)
+        click.echo(f"note: the campaign's sweeps are not stacked in {output} ({e}); each "
+                   "is in its own group", err=True)
     points = sum(len(ds) for ds in datasets)
     if kind == "csv":
         click.echo(f"wrote {points} points of {datasets[0].name} to {output}")
