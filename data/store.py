@@ -2,14 +2,19 @@
 
 Layout, format version 1 (every quantity carries a ``units`` attribute)::
 
-    /                               format = "sinelab", format_version = 1, created_utc
+    /                               format = "sinelab", format_version = 1, created_utc;
+                                    NX_class = "NXroot", default = "sweeps/<first sweep>"
     /sweeps/<name>/                 one group per sweep (an up-down run writes two)
     /simulations/<name>/            time series: see sinelab.data.timeseries
         attrs: kind ("measurement" | "prediction"), status ("partial" | "complete"),
                direction, points_planned, points_written, sample_rate_hz,
                excitation_channel, harmonic_orders, software_version, host, started_utc,
-               finished_utc, config_toml, config_json, instrument_json
-        frequency_hz                (n,)        float64   Hz
+               finished_utc, config_toml, config_json, instrument_json;
+               NX_class = "NXentry", default = "responses/<first response>"
+        frequency_hz                (n,)        float64   Hz; dimension scale of every
+                                                          per-point dataset (dimension 0)
+        harmonic                    (H+1,)      int64     axis: the orders 1 .. H+1
+        channel_a, channel_b        (C,)        string    axes of covariance (channel names)
         amplitude                   (n,)        float64   unit of the excitation channel
         channels/<ch>/phasor        (n, H+1)    complex128  order 1 (fundamental) first
         channels/<ch>/uncertainty   (n, H+1)    float64   standard uncertainty
@@ -18,11 +23,16 @@ Layout, format version 1 (every quantity carries a ``units`` attribute)::
         channels/<ch>/snr_db        (n,)        float64   dB
         responses/<r>/value         (n,)        complex128  attrs: expression, units
         responses/<r>/uncertainty   (n,)        float64
+        responses/<r>/frequency_hz  hard link to frequency_hz; the group is a NeXus NXdata:
+                                    signal = "value", axes = ["frequency_hz"]
         diagnostics/settled         (n,)        bool
         diagnostics/transient       (n,)        float64   relative transient left (estimate)
         diagnostics/settle_s, integration_s (n,) float64  s
         diagnostics/settle_blocks   (n,)        int64
         diagnostics/flags/<flag>    (n,)        bool      instrument events, excess_scatter
+        covariance                  (n, C, C)   complex128
+        noise_floor/                attrs: duration_s, samples, channels
+            rms, psd                (C,), (C, m) float64  axes channel (C,), frequency_hz (m,)
     /campaign/                      a campaign's file (sinelab.sweep.campaign): attrs name,
                                     campaign_toml, campaign_path, description, predict,
                                     software_version, updated_utc
@@ -39,6 +49,25 @@ hold the fill value: NaN, false or 0) and cut to ``points_written`` when the swe
 A reader trusts only the first ``points_written`` rows, so a sweep cut short by Ctrl-C or a
 crash keeps every completed point, and its ``status`` stays ``partial``. Complex values are stored as h5py's native
 compound ``(r, i)`` type, which h5py reads back as complex.
+
+Generic readers (no sinelab needed): the axes are HDF5 dimension scales (h5py
+``ds.dims[0][0]`` is the sweep's ``frequency_hz``; ``harmonic`` is dimension 1 of the
+``(n, H+1)`` datasets, ``channel_a`` / ``channel_b`` dimensions 1 and 2 of ``covariance``),
+so netCDF readers see named dimensions, one group at a time, without ``phony_dims``::
+
+    xr.open_dataset(path, group="sweeps/<name>/responses/<r>", engine="h5netcdf")
+    # value (complex128), uncertainty against the coordinate frequency_hz
+    xr.open_dataset(path, group="sweeps/<name>", engine="h5netcdf")
+    # amplitude, covariance; coordinates frequency_hz, harmonic, channel_a, channel_b
+
+Channel and diagnostics groups get the dimensions but not the coordinates (take them from
+the sweep group); ``xr.open_datatree`` of a whole file fails (``noise_floor/frequency_hz``
+is another axis of the same name). NeXus viewers (h5web, silx) follow the ``default``
+attributes from the root to the first sweep's first response and plot it against
+frequency. Files written before the scales (also format version 1; the version did not
+change, since the reader uses nothing new) lack them and read the same. An HDF5 object
+copy between files (:meth:`Store.copy_sweep`) would leave the scales' references pointing
+into the source file: the copy attaches them anew (:func:`attach_axes`).
 
 What the module holds: :class:`Store` (open a file; read sweeps; create, copy and delete
 them; the campaign group), :class:`SweepWriter` and :class:`StoreSink` (the engine's sinks),
@@ -70,6 +99,9 @@ FORMAT = "sinelab"
 FORMAT_VERSION = 1
 #: a sweep's prediction is stored beside it as NAME + this (campaigns with predict = true)
 PREDICTION_SUFFIX = "-pred"
+#: datasets of a sweep group that are axes only (HDF5 dimension scales beside
+#: ``frequency_hz``), no measured values
+AXIS_DATASETS = ("harmonic", "channel_a", "channel_b", "noise_floor/channel")
 
 
 def software_version() -> str:
@@ -314,11 +346,17 @@ class Store:
             raise StoreError(f"{self.path}: a sweep named {name!r} exists already")
         self.file.copy(source.file["sweeps"][name], sweeps, name=name)
         sweeps[name].attrs["created_index"] = len(sweeps) - 1
+        if sweeps[name]["frequency_hz"].attrs.get("CLASS") == b"DIMENSION_SCALE":
+            # an HDF5 object copy between files keeps the dimension scales' object
+            # references pointing into the source file: attach them anew
+            attach_axes(sweeps[name])
+        _point_root_default(self.file)
 
     def delete_sweep(self, name: str) -> None:
         """Remove sweep ``name`` (absent: nothing to do)."""
         if self.has_sweep(name):
             del self.file["sweeps"][name]
+            _point_root_default(self.file)
 
     def write_campaign(self, attrs: Mapping[str, Any], rows: Iterable[Mapping[str, Any]]) -> None:
         """Create the file's campaign group: ``attrs`` and the index, one row per sweep,
@@ -354,7 +392,9 @@ class Store:
         g.attrs["started_utc"] = utc_now()
         for k, v in attrs.items():
             g.attrs[k] = v
-        return SweepWriter(self, g, layout, rows=int(points_planned))
+        writer = SweepWriter(self, g, layout, rows=int(points_planned))
+        _point_root_default(self.file)
+        return writer
 
 
 def _grow(g, name: str, dtype, rows: int, cols=None, units: str | None = None):
@@ -370,6 +410,113 @@ def _grow(g, name: str, dtype, rows: int, cols=None, units: str | None = None):
     if units is not None:
         ds.attrs["units"] = units
     return ds
+
+
+def _create_axes(g, layout: SweepLayout) -> None:
+    """The sweep group's axes beside ``frequency_hz`` (:data:`AXIS_DATASETS`) and the NeXus
+    attributes: the sweep an NXentry whose default is its first response, each
+    ``responses/<R>`` an NXdata plotting ``value`` against a hard link ``frequency_hz``."""
+    h5py = _h5py()
+    h = g.create_dataset("harmonic", data=np.arange(1, layout.harmonics + 2, dtype=np.int64))
+    h.attrs["units"] = "1"
+    h.attrs["long_name"] = "harmonic order (1 = fundamental)"
+    names = np.array([c.name for c in layout.channels], dtype=object)
+    for axis, role in (("channel_a", "row"), ("channel_b", "column")):
+        d = g.create_dataset(axis, data=names, dtype=h5py.string_dtype())
+        d.attrs["description"] = f"channel of the covariance's {role} (dZ_{axis[-1]})"
+    g.attrs["NX_class"] = "NXentry"
+    for r in layout.responses:
+        rg = g[f"responses/{r.name}"]
+        rg["frequency_hz"] = g["frequency_hz"]  # a hard link: the same dataset
+        rg.attrs["NX_class"] = "NXdata"
+        rg.attrs["signal"] = "value"
+        rg.attrs["axes"] = ["frequency_hz"]
+        rg.attrs["frequency_hz_indices"] = 0
+    if layout.responses:
+        g.attrs["default"] = f"responses/{layout.responses[0].name}"
+
+
+def attach_axes(g) -> None:
+    """Attach a sweep group's axes as HDF5 dimension scales: ``frequency_hz`` as dimension 0
+    of every per-point dataset (everything but the axes and ``noise_floor/``), ``harmonic``
+    as dimension 1 of the ``(n, H+1)`` datasets, ``channel_a`` / ``channel_b`` as dimensions
+    1 and 2 of ``covariance``; in ``noise_floor/`` (its own frequency axis) ``channel`` and
+    ``frequency_hz`` as the dimensions of ``rms`` and ``psd``. Idempotent: existing
+    attachments are dropped first (an HDF5 object copy between files leaves them pointing
+    into the source file)."""
+    h5o = _h5py().h5o
+    names = []
+    # the low-level walk (object types without opening every object): a rebuilt campaign
+    # file repairs every sweep it copies
+    h5o.visit(g.id, lambda name, info: names.append(name.decode())
+              if info.type == h5o.TYPE_DATASET else None, info=True)
+    found = [(name, g[name]) for name in names]
+    for _, ds in found:
+        for key in ("DIMENSION_LIST", "REFERENCE_LIST"):
+            if key in ds.attrs:
+                del ds.attrs[key]
+    _attach_point_axes(g, [ds for name, ds in found if not name.startswith("noise_floor/")])
+    if "noise_floor" in g:
+        _attach_floor_axes(g["noise_floor"])
+
+
+def _attach_point_axes(g, datasets) -> None:
+    """Attach the sweep group's axes to ``datasets`` (the axes among them are skipped)."""
+    axes = {name: _scale(g[name], name) for name in (
+        "frequency_hz", "harmonic", "channel_a", "channel_b") if name in g}
+    freq, harmonic = axes["frequency_hz"], axes.get("harmonic")
+    cov_axes = [axes[a] for a in ("channel_a", "channel_b") if a in axes]
+    for ds in datasets:
+        if ds.ndim == 0 or any(ds == a for a in axes.values()):
+            continue
+        ds.dims[0].attach_scale(freq)
+        if ds.ndim == 2 and harmonic is not None and ds.shape[1] == harmonic.shape[0]:
+            ds.dims[1].attach_scale(harmonic)
+        elif ds.ndim == 3 and len(cov_axes) == 2 and ds.shape[1:] == (
+                cov_axes[0].shape[0], cov_axes[1].shape[0]):
+            ds.dims[1].attach_scale(cov_axes[0])
+            ds.dims[2].attach_scale(cov_axes[1])
+
+
+def _scale(ds, name: str):
+    """``ds`` made a dimension scale named ``name`` (if it is not one already)."""
+    if not ds.is_scale:
+        ds.make_scale(name)
+    return ds
+
+
+def _attach_floor_axes(fg) -> None:
+    """The noise floor group's axes: ``channel`` as dimension 0 of ``rms`` and ``psd``,
+    ``frequency_hz`` as dimension 1 of ``psd`` (every dimension labelled, or a netCDF reader
+    refuses the dataset)."""
+    if not all(k in fg for k in ("channel", "rms", "psd", "frequency_hz")):
+        return
+    ch, fr = _scale(fg["channel"], "channel"), _scale(fg["frequency_hz"], "frequency_hz")
+    rms, psd = fg["rms"], fg["psd"]
+    if rms.shape == ch.shape and psd.shape == (ch.shape[0], fr.shape[0]):
+        rms.dims[0].attach_scale(ch)
+        psd.dims[0].attach_scale(ch)
+        psd.dims[1].attach_scale(fr)
+
+
+def _point_root_default(f) -> None:
+    """Keep the file root's NeXus ``default`` on a sweep (the first with a default plot),
+    so that a NeXus viewer opening the file plots that sweep's first response."""
+    current = f.attrs.get("default")
+    if isinstance(current, bytes):
+        current = current.decode()
+    if current is not None and current in f and "default" in f[current].attrs:
+        return
+    sweeps = f.get("sweeps")
+    names = sorted(sweeps, key=lambda n: sweeps[n].attrs.get("created_index", 0)) if (
+        sweeps is not None) else []
+    target = next((f"sweeps/{n}" for n in names if "default" in sweeps[n].attrs), None)
+    if target is None:
+        if current is not None:
+            del f.attrs["default"]
+        return
+    f.attrs["NX_class"] = "NXroot"
+    f.attrs["default"] = target
 
 
 class SweepWriter:
@@ -436,6 +583,8 @@ class SweepWriter:
             add(f"diagnostics/flags/{fl}", "?", lambda p, fl=fl: bool(p.flags.get(fl, False)))
         for ch in layout.channels:
             group[f"channels/{ch.name}"].attrs["units"] = ch.unit
+        _create_axes(group, layout)
+        _attach_point_axes(group, [ds for ds, _ in self._ds])
         self.n = 0
         store.file.flush()
 
@@ -490,6 +639,10 @@ class SweepWriter:
             len(names), -1))
         psd.attrs["units"] = [f"{units.get(c, '')}^2/Hz" for c in names]
         psd.attrs["description"] = "one-sided power spectral density (Welch, Hann, 50 % overlap)"
+        ch = g.create_dataset("channel", data=np.array(names, dtype=object),
+                              dtype=_h5py().string_dtype())
+        ch.attrs["description"] = "channel of each row of rms and psd"
+        _attach_floor_axes(g)
         self.store.file.flush()
 
     def finish(self, status: str) -> None:
@@ -578,6 +731,17 @@ def read_sweeps(path) -> list[FRFDataset]:
     """Read every sweep of a sinelab HDF5 file, in the order they were measured."""
     with Store(path, "r") as s:
         return s.read_all()
+
+
+def read_campaign_xarray(path, *, kind: str = "measurement"):
+    """The sweeps of a campaign file as one ``xarray.Dataset``, stacked along the varied
+    parameters, so that ``read_campaign_xarray("c.h5").PS.sel(alpha=10.0)`` works where
+    the grid allows it (:func:`sinelab.data.labelled.campaign_to_xarray`; ``kind =
+    "prediction"`` stacks the predictions). Needs the ``netcdf`` extra (xarray)."""
+    from sinelab.data.labelled import campaign_to_xarray
+
+    with Store(path, "r") as s:
+        return campaign_to_xarray(s, kind=kind)
 
 
 def read_dataframe(path, name: str | None = None):

@@ -14,18 +14,24 @@ import time
 
 import click
 
-__all__ = ["Progress", "channel_span", "fmt_s", "noise_limited_note", "simulation_line",
-           "summary_line"]
+__all__ = ["Progress", "channel_span", "count", "fmt_s", "noise_limited_note",
+           "simulation_line", "summary_line"]
+
+
+def count(n: int, noun: str, plural: str | None = None) -> str:
+    """``1 curve``, ``2 curves`` (``plural`` for nouns that do not take an s)."""
+    return f"{n} {noun if n == 1 else (plural or noun + 's')}"
 
 
 def fmt_s(seconds: float) -> str:
-    """A duration: ``12.3 s`` below a minute, else ``m:ss`` or ``h:mm:ss``."""
+    """A duration that cannot be read as a clock time: ``12.3 s`` below a minute, else
+    ``4 min 05 s`` or ``1 h 02 min``."""
     seconds = max(0.0, float(seconds))
     if seconds < 60:
         return f"{seconds:.1f} s"
     m, s = divmod(int(round(seconds)), 60)
     h, m = divmod(m, 60)
-    return f"{h:d}:{m:02d}:{s:02d}" if h else f"{m:d}:{s:02d}"
+    return f"{h:d} h {m:02d} min" if h else f"{m:d} min {s:02d} s"
 
 
 class Progress:
@@ -34,6 +40,9 @@ class Progress:
     Called as the ``progress`` of :func:`sinelab.sweep.measure.run_config`
     (``progress(plan, point, k, signal_s)``), on stderr; ``quiet`` counts without printing.
     Call :meth:`finish` when the run is over (it ends the line).
+
+    The ETA is the planned excitation still to come at the pace measured since the first
+    point (:meth:`remaining_s`): "estimating" until a second point is measured.
 
     Under auto resolution (:mod:`sinelab.sweep.resolution`) the count of points is
     decided while measuring: the line reads ``point k (n planned, up to max_points)`` and
@@ -44,8 +53,9 @@ class Progress:
     within the limits).
     """
 
-    def __init__(self, plans, quiet: bool = False):
+    def __init__(self, plans, quiet: bool = False, clock=time.perf_counter):
         self.quiet = quiet
+        self.clock = clock
         self.total = sum(len(p.points) for p in plans)
         self.auto = any(p.resolution.auto for p in plans)
         # the noise floor recorded before the first point counts in the time
@@ -56,11 +66,28 @@ class Progress:
         # auto resolution: the planned points passed, and their estimated time
         self.grid_done = 0
         self.est_grid = self.floor_s
-        self.t0 = time.perf_counter()
+        self.t0 = clock()
+        # the pace is measured from the first point on: opening the instrument, compiling
+        # and the first point's start-up say nothing of the points to come
+        self.first: tuple[float, float, float] | None = None   # (wall, signal_s, est_done)
         self.last = 0.0
         self.line = ""
         self.shown = True
         self.tty = sys.stderr.isatty()
+
+    def remaining_s(self, now: float, signal_s: float, est_left: float) -> float | None:
+        """Wall time for ``est_left`` seconds of planned excitation still to come, at the
+        pace measured since the first point: wall seconds per excitation second, times
+        the excitation measured per excitation planned (adaptive settling and levelling
+        take more than planned); None before a second point has been measured."""
+        if self.first is None or self.done < 2:
+            return None
+        wall0, sig0, est0 = self.first
+        played = signal_s - sig0
+        planned = self.est_done - est0
+        if played <= 0 or planned <= 0:
+            return None
+        return est_left * (played / planned) * ((now - wall0) / played)
 
     def __call__(self, plan, point, k, signal_s) -> None:
         self.done += 1
@@ -70,21 +97,27 @@ class Progress:
         if not auto or point.placement == "grid":
             self.grid_done += 1
             self.est_grid += t
+        now = self.clock()
+        if self.first is None:
+            self.first = (now, float(signal_s), self.est_done)
         if self.quiet:
             return
-        now = time.perf_counter()
         elapsed = now - self.t0
-        rate = elapsed / self.est_done if self.est_done > 0 else 0.0
+
+        def left(est_left):
+            r = self.remaining_s(now, float(signal_s), est_left)
+            return "estimating" if r is None else fmt_s(r)
+
         if not self.auto:
-            eta = fmt_s((self.est_total - self.est_done) * rate)
+            eta = left(self.est_total - self.est_done)
         else:
-            left = max(self.est_total - self.est_grid, 0.0) * rate
+            rest = max(self.est_total - self.est_grid, 0.0)
             if auto and plan.resolution.monotonic:
                 density = ((self.est_done - self.floor_s) / (self.est_grid - self.floor_s)
                            if self.est_grid > self.floor_s else 1.0)
-                eta = "~" + fmt_s(left * density)
+                eta = "~" + left(rest * density)
             elif self.grid_done < self.total:
-                eta = fmt_s(left) + " + refinement"
+                eta = left(rest) + " + refinement"
             else:
                 eta = "refining"
         if auto:
@@ -95,6 +128,9 @@ class Progress:
         line = (f"{plan.name}: {count}  {point.frequency_hz:10.4g} Hz  elapsed "
                 f"{fmt_s(elapsed)}  ETA {eta}")
         final = not self.auto and self.done == self.total
+        if final:
+            line = (f"{plan.name}: {count}  {point.frequency_hz:10.4g} Hz  done in "
+                    f"{fmt_s(elapsed)}")
         self.line = line
         if self.tty:
             click.echo("\r" + line.ljust(100), nl=final, err=True)

@@ -15,7 +15,7 @@ from functools import partial
 import click
 
 from sinelab.sweep.cli.flags import parameter_flags
-from sinelab.sweep.cli.format import (Progress, channel_span, fmt_s, noise_limited_note,
+from sinelab.sweep.cli.format import (Progress, channel_span, count, fmt_s, noise_limited_note,
                                       simulation_line, summary_line)
 
 #: the library parameters these commands pass from their flags (see sinelab.sweep.cli.flags)
@@ -280,7 +280,7 @@ def plot(file, sweeps, responses, output):
             s.read()  # raises: the file holds no sweeps
         datasets = [s.read(n) for n in names]
     n = save_bode(datasets, output, responses=list(responses) or None, write=_write_atomic)
-    click.echo(f"wrote {output}: {n} curves")
+    click.echo(f"wrote {output}: {count(n, 'curve')}")
 
 
 @click.command("simulate")

@@ -12,7 +12,7 @@ import time
 import click
 
 from sinelab.sweep.cli.flags import parameter_flags
-from sinelab.sweep.cli.format import fmt_s
+from sinelab.sweep.cli.format import count, fmt_s
 
 
 @click.command("report")
@@ -47,7 +47,8 @@ def report(files, output, fmt, figures_dir, figure_format, tolerance_db, toleran
     res = write_report(rep, output, fmt=fmt, figures_dir=figures_dir,
                        figure_format=figure_format)
     extra = f" and {len(res['files']) - 1} figure files in {figures_dir}" if figures_dir else ""
-    click.echo(f"wrote {output}: {len(rep.curves)} curves, {res['figures']} figures{extra}")
+    click.echo(f"wrote {output}: {count(len(rep.curves), 'curve')}, "
+               f"{count(res['figures'], 'figure')}{extra}")
 
 
 @click.command("reproduce")
@@ -87,7 +88,7 @@ def reproduce(paper, output_dir, jobs, force, points, pdf, quiet=False):
                                                            "finished"):
             ev = info["event"]
             extra = f" in {fmt_s(info['wall_s'])}" if "wall_s" in info else ""
-            click.echo(f"{paper}: {stage} {ev}{extra}", err=True)
+            click.echo(f"{paper}: {stage}: {ev}{extra}", err=True)
 
     with one_blas_thread():
         from sinelab.identify.report.html import write_report

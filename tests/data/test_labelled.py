@@ -521,3 +521,15 @@ def test_sweep_export_of_a_campaign_to_netcdf_stacks_it(grid, tmp_path):
         assert np.allclose(got.values, direct.responses["PS"].value, rtol=1e-12, atol=0)
         assert np.array_equal(stacked.frequency_hz.values, direct.frequency_hz)
     stacked.close()
+
+
+def test_read_campaign_xarray_is_the_one_call(grid):
+    """`read_campaign_xarray(path)` opens the file and stacks it: the same dataset as
+    `campaign_to_xarray` on the open store, `.PS.sel(alpha=10.0)` a (levels, frequency)
+    array."""
+    from sinelab.data.store import read_campaign_xarray
+
+    x = read_campaign_xarray(grid)
+    with Store(grid) as s:
+        xr.testing.assert_identical(x, campaign_to_xarray(s))
+    assert x.PS.sel(alpha=10.0).dims == ("excitation_amplitude", "frequency_hz")

@@ -187,7 +187,7 @@ def test_reader_trusts_only_points_written(tmp_path, rng):
         g.attrs["points_written"] = 2
 
         def grow(name, obj):
-            if isinstance(obj, h5py.Dataset):
+            if isinstance(obj, h5py.Dataset) and obj.maxshape[0] is None:  # per point
                 obj.resize(obj.shape[0] + 3, axis=0)  # garbage rows (fill value)
 
         g.visititems(grow)
@@ -330,6 +330,11 @@ def test_file_follows_the_documented_layout(measured):
             "noise_floor/psd": (None, np.float64, None),
             "responses/H/value": ((n,), np.complex128, "V/V"),
             "responses/H/uncertainty": ((n,), np.float64, "V/V"),
+            # axes only (dimension scales), see tests/data/test_generic_readers.py
+            "harmonic": ((3,), np.int64, "1"),
+            "channel_a": ((2,), object, None),
+            "channel_b": ((2,), object, None),
+            "noise_floor/channel": ((2,), object, None),
         }
         for ch in ("x", "y"):
             expected |= {

@@ -402,7 +402,7 @@ def test_plot_writes_a_real_png(runner, measured, tmp_path):
     out, _ = measured
     png = tmp_path / "bode.png"
     result = ok(invoke(runner, "plot", out, "-o", png))
-    assert result.stdout.strip() == f"wrote {png}: 1 curves"
+    assert result.stdout.strip() == f"wrote {png}: 1 curve"
     assert_png(png)
     plain = tmp_path / "plain.txt"
     plain.write_text("")
@@ -415,7 +415,7 @@ def test_plot_of_up_down_and_svg(runner, up_down, tmp_path):
     assert_png(png)
     svg = tmp_path / "ud.svg"
     result = ok(invoke(runner, "plot", up_down, "-o", svg, "--sweep", "lowpass-down"))
-    assert result.stdout.strip().endswith("1 curves")
+    assert result.stdout.strip().endswith("1 curve")
     assert svg.read_text().lstrip().startswith("<?xml") and "<svg" in svg.read_text()
 
 
@@ -473,11 +473,11 @@ def test_plan_prints_every_point_and_the_estimate(runner, small_config):
 
 
 def clock(text: str) -> float:
-    """Seconds from the CLI's '12.3 s', 'm:ss' or 'h:mm:ss'."""
-    if text.endswith(" s"):
-        return float(text[:-2])
-    parts = [int(p) for p in text.split(":")]
-    return sum(v * 60 ** i for i, v in enumerate(reversed(parts)))
+    """Seconds from the CLI's durations: '12.3 s', '4 min 05 s' or '1 h 02 min'."""
+    m = re.fullmatch(r"(?:(\d+) h )?(?:(\d+) min)?(?: ?([\d.]+) s)?", text.strip())
+    assert m and any(m.groups()), text
+    h, mi, s = (float(g) if g else 0.0 for g in m.groups())
+    return 3600 * h + 60 * mi + s
 
 
 def test_plan_of_adaptive_example_prints_the_range(runner):

@@ -142,3 +142,41 @@ def test_plan_of_hardware_configs_opens_no_device(tmp_path):
         bad.write_text(text.replace("[instrument]", "[instrument]\nbogus_key = 1", 1))
         r = runner.invoke(main, ["plan", str(bad)])
         assert r.exit_code == 2 and "bogus_key" in r.output, (name, r.output)
+
+
+def test_the_eta_follows_the_measured_pace_not_the_start_up(capsys):
+    """A scripted run (the clock and the excitation played are given): 20 s of start-up
+    before the first point (opening, compiling), then every point plays twice its planned
+    excitation (adaptive settling) at 0.5 s of wall time per excitation second. From the
+    second point on, the ETA is exactly the wall time the remaining points take (their
+    planned time x 2 x 0.5); at the first it says "estimating" instead of a guess 20 s
+    off; the last line says the run is done. Durations read as durations: 614 s is
+    "10 min 14 s", never "10:14"."""
+    from sinelab.sweep.cli.format import Progress, fmt_s
+    from sinelab.sweep.plan import Integration, Settling, frequency_grid, make_plans
+
+    (plan,) = make_plans(name="p", sample_rate_hz=10_000.0, excitation_channel="x",
+                         frequency_hz=frequency_grid(start_hz=10.0, stop_hz=1000.0, points=12),
+                         amplitude=1.0, settling=Settling(mode="fixed", periods=20,
+                                                          noise_floor_s=0.0),
+                         integration=Integration(periods=10, harmonics=1))
+    times = [plan.point_time_s(p) for p in plan.points]
+    clock = {"t": 0.0}
+    prog = Progress([plan], clock=lambda: clock["t"])
+    prog.tty = False
+    prog.last = -1e9
+    played = 0.0
+    clock["t"] = 20.0
+    etas = []
+    for k, p in enumerate(plan.points, 1):
+        played += 2 * times[k - 1]
+        clock["t"] += 0.5 * 2 * times[k - 1]
+        prog.last = -1e9                       # print every point
+        prog(plan, p, k, played)
+        etas.append(capsys.readouterr().err.strip())
+    assert etas[0].endswith("ETA estimating"), etas[0]
+    for k in range(2, len(times)):
+        truth = sum(times[k:])                 # 2 x 0.5 x the planned time left
+        assert etas[k - 1].endswith(f"ETA {fmt_s(truth)}"), (k, etas[k - 1], truth)
+    assert "done in" in etas[-1] and "ETA" not in etas[-1], etas[-1]
+    assert fmt_s(614) == "10 min 14 s" and fmt_s(3725) == "1 h 02 min"
