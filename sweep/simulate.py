@@ -15,7 +15,8 @@ A simulation config is a TOML file (every key is checked; unknown keys are error
     # sine:      amplitude, frequency_hz, ramp_s (0)
     # shock:     amplitude, width_s, start_s
     # black-dot: start_s, length_s (6e-4), amplitude + frequency_hz (optional sine),
-    #            ramp_s (0), signal (the gated signal; default: the only one)
+    #            ramp_s (0), drift_force (optional force while the defect lasts),
+    #            signal (the gated signal; default: the only one)
 
 The excitation is a function of the time ``t`` (s), with ``t = 0`` at the first recorded
 sample and the simulation starting at ``t = -settle_s`` from rest:
@@ -27,8 +28,12 @@ sample and the simulation starting at ``t = -settle_s`` from rest:
 * **black-dot**: the disc defect of the CD drive: the gated signal (the sensed radial error
   ``e``) reads 0 for ``start_s <= t < start_s + length_s``, then the loop recovers. The
   defect changes nothing on a loop at rest (``e`` is 0 anyway): give a sine
-  (``amplitude``, ``frequency_hz``) or sensor noise to see it. Only instruments with a gated
-  signal (a loop declaring ``gates``) can simulate it.
+  (``amplitude``, ``frequency_hz``), a ``drift_force`` or sensor noise to see it. The
+  ``drift_force`` is a constant excitation for exactly the defect's samples (a force on the
+  lens while the loop is blind, zero otherwise): on a loop at rest the blind controller's
+  input stays 0, so its output does too whatever the controller, and every controller
+  finds the same state when the defect ends (the comparable start of the paper's Fig. 16).
+  Only instruments with a gated signal (a loop declaring ``gates``) can simulate it.
 
 :func:`simulate` runs a config and returns a :class:`~sinelab.data.timeseries.TimeSeries`
 with per-sample flags (exact per sample when the instrument can replay a run after
@@ -212,7 +217,8 @@ class Shock(Scenario):
 
 @dataclass(frozen=True, kw_only=True)
 class BlackDot(Scenario):
-    """The gated signal reads 0 for ``length_s`` from ``start_s``; optional sine."""
+    """The gated signal reads 0 for ``length_s`` from ``start_s``; optional sine, optional
+    constant ``drift_force`` during the defect (see the module docstring)."""
 
     kind = "black-dot"
     start_s: float
@@ -220,6 +226,7 @@ class BlackDot(Scenario):
     amplitude: float | None = None
     frequency_hz: float | None = None
     ramp_s: float = 0.0
+    drift_force: float | None = None
     signal: str | None = None
 
     def __post_init__(self) -> None:
@@ -239,6 +246,9 @@ class BlackDot(Scenario):
             _num("amplitude", self.amplitude, gt=0)
             _num("frequency_hz", self.frequency_hz, unit="Hz", gt=0)
         _num("ramp_s", self.ramp_s, unit="s", ge=0)
+        if self.drift_force is not None and _num("drift_force", self.drift_force) == 0:
+            raise ConfigError("scenario.drift_force = 0: must be a number != 0 (its sign is "
+                              "the direction; leave it out for no force)")
         if self.signal is not None and not isinstance(self.signal, str):
             raise ConfigError(f"scenario.signal = {self.signal!r}: must be a signal name")
 
@@ -252,17 +262,25 @@ class BlackDot(Scenario):
 
     def excitation(self, time_s):
         t = np.asarray(time_s, dtype=float)
-        if self.amplitude is None:
-            return np.zeros_like(t)
-        w = _raised_cosine(t, -self.settle_s, self.ramp_s)
-        return self.amplitude * w * np.sin(2 * np.pi * self.frequency_hz * t)
+        x = np.zeros_like(t)
+        if self.amplitude is not None:
+            w = _raised_cosine(t, -self.settle_s, self.ramp_s)
+            x = self.amplitude * w * np.sin(2 * np.pi * self.frequency_hz * t)
+        if self.drift_force is not None:
+            x = x + self.drift_force * (1.0 - self.gate(t))
+        return x
 
     def gate(self, time_s):
         t = np.asarray(time_s, dtype=float)
         return np.where((t >= self.start_s) & (t < self.start_s + self.length_s), 0.0, 1.0)
 
+    @property
+    def end_s(self) -> float:
+        """End of the defect, s (the first sample at or after it reads ``e`` again)."""
+        return self.start_s + self.length_s
+
     def peak(self) -> float:
-        return abs(self.amplitude or 0.0)
+        return abs(self.amplitude or 0.0) + abs(self.drift_force or 0.0)
 
 
 _CLASSES: dict[str, type[Scenario]] = {"sine": Sine, "shock": Shock, "black-dot": BlackDot}
@@ -371,7 +389,10 @@ def _resolve(inst, scenario: Scenario):
         out = scenario.channel
     full = next(c for c in inst.outputs if c.name == out)
     if scenario.peak() > full.full_scale:
-        raise ConfigError(f"scenario.amplitude = {scenario.peak()!r}: exceeds the full scale "
+        key = "amplitude"
+        if isinstance(scenario, BlackDot) and scenario.drift_force is not None:
+            key = "drift_force" if scenario.amplitude is None else "amplitude + |drift_force|"
+        raise ConfigError(f"scenario.{key} = {scenario.peak()!r}: exceeds the full scale "
                           f"{full.full_scale:g} {full.unit} of output {out!r}")
     names = [c.name for c in inst.channels]
     record = list(scenario.record) if scenario.record is not None else names
@@ -437,6 +458,51 @@ def _refined(segments, fired, first_recorded: int):
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class ScenarioInputs:
+    """What :func:`run_scenario` feeds an instrument, sample by sample.
+
+    Attributes
+    ----------
+    channel : str
+        The driven output.
+    record : list of str
+        The channels to keep.
+    settle_samples, samples : int
+        Samples simulated before ``t = 0`` (discarded) and recorded.
+    time_s : ndarray, shape (settle_samples + samples,)
+        Time of every simulated sample, s (``t = 0`` at the first recorded one).
+    excitation : ndarray, shape (settle_samples + samples,)
+        The driven output's samples.
+    gate : ndarray, shape (n_gated_signals, settle_samples + samples) or None
+        The gate masks (1 passes, 0 reads 0); None without a gated signal.
+    """
+
+    channel: str
+    record: list
+    settle_samples: int
+    samples: int
+    time_s: np.ndarray
+    excitation: np.ndarray
+    gate: np.ndarray | None
+
+
+def scenario_inputs(inst, scenario: Scenario) -> ScenarioInputs:
+    """The inputs of ``scenario`` on the open instrument ``inst``, checked against it."""
+    fs = float(inst.sample_rate_hz)
+    scenario.check_rate(fs)
+    out, record, gate_row = _resolve(inst, scenario)
+    n0 = int(round(scenario.settle_s * fs))
+    n = int(round(scenario.duration_s * fs))
+    t_all = (np.arange(n0 + n) - n0) / fs
+    x = np.ascontiguousarray(scenario.excitation(t_all), dtype=float)
+    gate = None
+    if gate_row is not None:
+        gate = np.ones((len(_gated_signals(inst)), n0 + n))
+        gate[gate_row] = scenario.gate(t_all)
+    return ScenarioInputs(out, record, n0, n, t_all, x, gate)
+
+
 def run_scenario(inst, scenario: Scenario, *, block_samples: int = BLOCK_SAMPLES):
     """Run ``scenario`` on an open instrument at rest.
 
@@ -454,16 +520,9 @@ def run_scenario(inst, scenario: Scenario, *, block_samples: int = BLOCK_SAMPLES
         settling), ``settle_s`` (as simulated: whole samples).
     """
     fs = float(inst.sample_rate_hz)
-    scenario.check_rate(fs)
-    out, record, gate_row = _resolve(inst, scenario)
-    n0 = int(round(scenario.settle_s * fs))
-    n = int(round(scenario.duration_s * fs))
-    t_all = (np.arange(n0 + n) - n0) / fs
-    x = np.ascontiguousarray(scenario.excitation(t_all), dtype=float)
-    gate = None
-    if gate_row is not None:
-        gate = np.ones((len(_gated_signals(inst)), n0 + n))
-        gate[gate_row] = scenario.gate(t_all)
+    inputs = scenario_inputs(inst, scenario)
+    out, record, x, gate = inputs.channel, inputs.record, inputs.excitation, inputs.gate
+    n0, n = inputs.settle_samples, inputs.samples
     block = max(1, int(block_samples))
     # blocks never straddle t = 0, so flags raised while settling stay there
     segments = _blocks(0, n0, block) + _blocks(n0, n0 + n, block)

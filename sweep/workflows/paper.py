@@ -6,8 +6,11 @@ and how it compares with what the paper reports (the targets of the design note
 :func:`heertjes2006_report` builds the ordinary :class:`~sinelab.identify.report.build.Report` of
 the three files the reproduction wrote and adds to it: a text per figure (keyed by figure
 id), the table of reproduced quantities against the paper's, the paper's Table I from the
-model, and the describing-function response of Fig. 9 drawn over the simulated 40 Hz
-records.
+model, the describing-function response of Fig. 9 drawn over the simulated 40 Hz
+records, and the envelopes of the dominant closed-loop poles drawn over the black-dot
+records of Fig. 16 (:func:`sinelab.identify.report.recovery.envelope_traces`; the whole
+figure, :func:`sinelab.identify.report.recovery.recovery_figure`, from
+``rep.black_dot``).
 """
 
 from __future__ import annotations
@@ -121,14 +124,57 @@ def _texts(rep, report: Report) -> dict[str, str]:
                 f"flattened where the dead zone passes it, which the single sinusoid of the "
                 f"describing function cannot follow; its fundamental agrees.")
         elif name.startswith("black-dot"):
-            t[f"time-{name}"] = (
-                f"Paper Fig. 16: a black dot (e reads 0 for 0.6 ms) under the 40 Hz force, "
-                f"{name[len('black-dot-'):].replace('-', ' = ', 1).replace('-delta-0', ', delta = 0')}. "
-                f"The lens drifts while the loop is blind, by an amount set by the error just "
-                f"before the dot; on this reconstruction the low-gain drive (larger error under "
-                f"the 40 Hz force) can drift past e_max, where the paper shows the nonlinear "
-                f"drive recovering with the low-gain limit's damping.")
+            t[f"time-{name}"] = _black_dot_text(rep, name)
     return t
+
+
+def _black_dot_text(rep, name: str) -> str:
+    from sinelab.identify.report.recovery import pole_text
+    from sinelab.sweep.workflows.targets import PAPER_DOMINANT_POLES
+
+    study = rep.black_dot
+    head = ("Paper Fig. 16: a black dot (e reads 0 for 0.6 ms) on the drive at rest, with a "
+            "constant force on the lens while it lasts. The blind controller's input is 0, so "
+            "its output stays 0 whatever alpha and delta: every setting finds the lens at the "
+            "same place and speed when the dot ends")
+    if study is None:
+        return head + "."
+    lo, hi, nl = study.low, study.high, study.nonlinear
+    k = int(np.searchsorted(nl.time_s, nl.dot_end_s - 1e-12))
+    after = nl.time_s >= nl.dot_end_s
+    head += (f" (e = {nl.e[k] * 1e9:.0f} nm), and its recovery is the step-like response of "
+             f"its own loop from that state. ")
+    if name in (lo.name, hi.name):
+        r = lo if name == lo.name else hi
+        paper = PAPER_DOMINANT_POLES.get(r.alpha if r is hi else 0.0)
+        ptext = f"; the paper: {pole_text(paper, 2)}" if paper is not None else ""
+        more = ("" if r is lo else
+                " In the first millisecond a faster pair (the low-gain limit's dominant pair, "
+                "moved by the extra gain) and fast real modes add to it, so the envelope "
+                "bounds the ringing only from about 1 ms on.")
+        return head + (
+            f"{r.label}: the dashed lines are the envelope of its dominant closed-loop poles "
+            f"{pole_text(r.model_pole)} (the simulator's discrete model{ptext}), around the "
+            f"slow real modes the oscillation rides on. Fitted to the simulated error (matrix "
+            f"pencil, from 3 samples to 4 ms after the dot): sigma = {r.mode.sigma:.4g} 1/s, "
+            f"omega_d = {r.mode.omega_d:.4g} rad/s, damping ratio {r.mode.damping:.2f}.{more}")
+    if not np.isfinite(study.transition_s):
+        return head + f"{nl.label}: no transition from high- to low-gain-like dynamics found."
+    frac = study.transition_level_m / nl.delta
+    return head + (
+        f"{nl.label}: right after the dot (|e| up to {np.max(np.abs(nl.e[after])) * 1e9:.0f} "
+        f"nm, far above delta) it follows the high-gain limit (the dashed envelope is the "
+        f"high-gain limit's): started from its state, the high-gain limit reproduces its "
+        f"next {study.likeness.horizon_s * 1e3:g} ms far better than the low-gain limit "
+        f"(likeness {study.start_likeness:.2f}, 1 = high-gain). At "
+        f"{(study.transition_s - nl.dot_end_s) * 1e3:.2f} ms after the dot, with |e| = "
+        f"{study.transition_level_m * 1e9:.1f} nm = {frac:.2f} delta, its local dynamics turn "
+        f"low-gain-like for good (the dead zone's gain alpha (1 - delta/|e|) is half of alpha "
+        f"at 2 delta): the paper's 'transition toward the low-gain limit response as soon as "
+        f"the radial error signal becomes small enough'. What remains is driven by the "
+        f"additional controller's state, charged while |e| > delta and no longer fed inside "
+        f"the dead zone: a residual error of a few nm that decays slowly (through that "
+        f"controller's lag and the low-gain loop's slow real modes), without ringing.")
 
 
 def _targets_table(rep) -> Table:
@@ -160,5 +206,9 @@ def heertjes2006_report(rep, **options) -> Report:
     report = build_report(files, title=TITLE, **options)
     overlays = {name: (("describing function", "e", t, e),)
                 for name, (t, e) in rep.df_40hz.items()}
+    if rep.black_dot is not None:
+        from sinelab.identify.report.recovery import envelope_traces
+
+        overlays.update(envelope_traces(rep.black_dot))
     return replace(report, texts=_texts(rep, report),
                    tables=(_targets_table(rep), _table_i(rep)), overlays=overlays)

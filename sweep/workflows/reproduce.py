@@ -14,8 +14,10 @@ paper's reported quantities back from them:
     domain for the nominal drive and both linear limits: Figs. 13-14.
 ``timeseries.h5``
     Time-domain simulations (see :data:`SIMULATIONS`): the nominal drive under a 40 Hz
-    force at 1, 3 and 9 mN (Figs. 7 and 9) and a black dot under the 40 Hz 3 mN force
-    for the low-gain limit, the nominal drive and the high-gain limit (Fig. 16).
+    force at 1, 3 and 9 mN (Figs. 7 and 9), and a black dot on the drive at rest with a
+    1 mN force while it lasts (``examples/cd-black-dot-step.toml``: every setting
+    recovers from the same state) for the low-gain limit, the high-gain limit and the
+    nominal drive (Fig. 16, analysed by :mod:`sinelab.sweep.workflows.blackdot`).
 
 A file whose content is complete and made with the same settings is reused (no
 re-measurement); an interrupted campaign is resumed; ``force=True`` redoes everything. A
@@ -43,12 +45,13 @@ import numpy as np
 
 from sinelab.data.errors import ConfigError, SinelabError
 
-from sinelab.sweep.workflows.targets import (HIGH, TableIRow, Target, campaign_targets,
-                                             df_error_phasor, dropout_targets, model_targets)
+from sinelab.sweep.workflows.targets import (HIGH, TableIRow, Target, black_dot_targets,
+                                             campaign_targets, df_error_phasor,
+                                             dropout_targets, model_targets)
 
-__all__ = ["FILES", "Reproduction", "SIMULATIONS", "TableIRow", "Target", "df_error_phasor",
-           "reproduction_campaign", "reproduction_dropout", "reproduction_simulations",
-           "run_heertjes2006"]
+__all__ = ["BLACK_DOT", "FILES", "Reproduction", "SIMULATIONS", "TableIRow", "Target",
+           "df_error_phasor", "reproduction_campaign", "reproduction_dropout",
+           "reproduction_simulations", "run_heertjes2006"]
 
 #: output file of every stage, in ``out_dir``
 FILES = {"campaign": "heertjes2006.h5", "dropout": "dropout.h5",
@@ -58,11 +61,14 @@ SIMULATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "40hz-1mN": ("examples/cd-40hz.toml", {"scenario.amplitude": 0.001}),
     "40hz-3mN": ("examples/cd-40hz.toml", {"scenario.amplitude": 0.003}),
     "40hz-9mN": ("examples/cd-40hz.toml", {"scenario.amplitude": 0.009}),
-    "black-dot-alpha-0": ("examples/cd-black-dot.toml", {"instrument.alpha": 0.0}),
-    "black-dot-alpha-10": ("examples/cd-black-dot.toml", {"instrument.alpha": 10.0}),
-    "black-dot-alpha-10-delta-0": ("examples/cd-black-dot.toml",
+    "black-dot-alpha-0": ("examples/cd-black-dot-step.toml", {"instrument.alpha": 0.0}),
+    "black-dot-alpha-10": ("examples/cd-black-dot-step.toml", {"instrument.alpha": 10.0}),
+    "black-dot-alpha-10-delta-0": ("examples/cd-black-dot-step.toml",
                                    {"instrument.alpha": 10.0, "instrument.delta": 0.0}),
 }
+#: Fig. 16's roles (:func:`sinelab.sweep.workflows.blackdot.black_dot_study`) -> record
+BLACK_DOT = {"low": "black-dot-alpha-0", "high": "black-dot-alpha-10-delta-0",
+             "nonlinear": "black-dot-alpha-10"}
 CAMPAIGN = "campaigns/heertjes2006.toml"
 DROPOUT = "examples/cd-dropout.toml"
 
@@ -96,6 +102,10 @@ class Reproduction:
     points, dropout_points : int or None
         The frequency-point overrides of the campaign and the dropout study (None: as
         shipped).
+    black_dot : BlackDotStudy or None
+        Fig. 16: the black-dot recoveries of both linear limits and the nominal drive, their
+        dominant poles, fitted modes and the nonlinear drive's transition
+        (:class:`sinelab.identify.recovery.BlackDotStudy`).
     """
 
     files: dict[str, Path]
@@ -108,6 +118,7 @@ class Reproduction:
     reused: dict[str, bool] = field(default_factory=dict)
     points: int | None = None
     dropout_points: int | None = None
+    black_dot: Any = None
 
     def number(self, key: str) -> Target:
         """The row ``key`` of :attr:`numbers`."""
@@ -194,9 +205,14 @@ def reproduction_simulations() -> dict[str, Any]:
             _set(table, k, v)
         inst, sc = table["instrument"], table["scenario"]
         table["name"] = name
-        what = (f"40 Hz force of {sc['amplitude'] * 1e3:g} mN" if sc["kind"] == "sine" else
-                f"{sc['length_s'] * 1e3:g} ms black dot under a 40 Hz "
-                f"{sc['amplitude'] * 1e3:g} mN force")
+        if sc["kind"] == "sine":
+            what = f"40 Hz force of {sc['amplitude'] * 1e3:g} mN"
+        elif "drift_force" in sc:
+            what = (f"{sc['length_s'] * 1e3:g} ms black dot at rest, "
+                    f"{sc['drift_force'] * 1e3:g} mN force while it lasts")
+        else:
+            what = (f"{sc['length_s'] * 1e3:g} ms black dot under a 40 Hz "
+                    f"{sc['amplitude'] * 1e3:g} mN force")
         table["description"] = (f"CD drive (alpha = {inst['alpha']:g}, delta = "
                                 f"{inst['delta'] * 1e9:g} nm), {what}")
         out[name] = simulation_config_from_table(
@@ -336,6 +352,14 @@ def _stage(stage: str, out: Path, what: str, force: bool, state, run, emit) -> b
     return False
 
 
+def _black_dot(cfgs, out: Path):
+    from sinelab.data.timeseries import read_simulation
+    from sinelab.sweep.workflows.blackdot import black_dot_study
+
+    return black_dot_study({r: cfgs[n] for r, n in BLACK_DOT.items()},
+                           {r: read_simulation(out, n) for r, n in BLACK_DOT.items()})
+
+
 def _df_40hz(cfgs, out: Path):
     from sinelab.data.timeseries import read_simulation
 
@@ -434,8 +458,10 @@ def run_heertjes2006(out_dir, *, jobs: int = 2, progress: ProgressFn | None = No
     emit("analyse", {"event": "start"})
     high = next(v for v in camp.variants if v.name == HIGH)
     table, model_rows = model_targets()
+    black_dot = _black_dot(sims, files["timeseries"])
     numbers = (campaign_targets(files["campaign"], float(high.config.instrument["alpha"]))
-               + dropout_targets(files["dropout"]) + model_rows)
+               + dropout_targets(files["dropout"]) + model_rows
+               + black_dot_targets(black_dot))
     curves, phasors = _df_40hz(sims, files["timeseries"])
     wall["analyse"] = time.perf_counter() - ts
     emit("analyse", {"event": "finished", "wall_s": wall["analyse"]})
@@ -443,4 +469,5 @@ def run_heertjes2006(out_dir, *, jobs: int = 2, progress: ProgressFn | None = No
     emit("done", {"event": "finished", "wall_s": wall["total"]})
     return Reproduction(files=files, numbers=tuple(numbers), table_i=table, df_40hz=curves,
                         df_40hz_phasor_m=phasors, records=tuple(sims), wall_s=wall,
-                        reused=reused, points=points, dropout_points=dropout_points)
+                        reused=reused, points=points, dropout_points=dropout_points,
+                        black_dot=black_dot)

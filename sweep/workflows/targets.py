@@ -9,7 +9,13 @@ computed from the files just written, with the agreement rule stated in the row:
   limits' gain margins within 1 dB of each other;
 * extra low-frequency control effort within ±0.5 dB of 20 log10(1 + α);
 * dropout improvements within 10 % of the paper's 6× and 11× (read from a figure);
-* circle criterion: it must hold for α = 10 (min Re G > -1/10).
+* circle criterion: it must hold for α = 10 (min Re G > -1/10);
+* Fig. 16 (:func:`black_dot_targets`): the dominant closed-loop poles of both linear limits
+  (the simulator's discrete model) within 5 % of the paper's; the decay rate and damped
+  frequency fitted to each simulated recovery within 5 % of the model's poles; the
+  nonlinear drive high-gain-like right after the dot (likeness >= 0.8), its transition to
+  low-gain-like dynamics at an error between delta and 3 delta, and low-gain-like after it
+  (mean likeness <= 0.2).
 
 :func:`model_targets` also gives Table I from the continuous model, and
 :func:`df_error_phasor` the describing-function radial error of Fig. 9.
@@ -26,8 +32,9 @@ import numpy as np
 
 from sinelab.data.errors import ConfigError
 
-__all__ = ["TABLE_I_ALPHAS", "TableIRow", "Target", "campaign_targets", "df_error_phasor",
-           "dropout_targets", "model_targets"]
+__all__ = ["PAPER_DOMINANT_POLES", "TABLE_I_ALPHAS", "TableIRow", "Target",
+           "black_dot_targets", "campaign_targets", "df_error_phasor", "dropout_targets",
+           "model_targets"]
 
 NOMINAL = "examples/cd-nominal-3mN.toml"
 LOW, HIGH = "linear-low-3mN", "linear-high-3mN"
@@ -38,6 +45,11 @@ PAPER_PHASE_MARGIN_DEG = {0.0: 35.0, 10.0: 23.0}
 RECONSTRUCTION_PHASE_MARGIN_DEG = {0.0: 34.8, 1.0: 33.7, 2.0: 32.5, 5.0: 29.0, 10.0: 22.9,
                                    20.0: 11.1}
 RECONSTRUCTION_GAIN_MARGIN_DB = {0.0: 7.2, 10.0: 7.0}
+#: the paper's dominant closed-loop poles (Sec. IV, Fig. 16; exponents read from context),
+#: rad/s, by alpha of the linear limit
+PAPER_DOMINANT_POLES = {0.0: complex(-7.7e3, 1.1e4), 10.0: complex(-1.4e3, 4.0e3)}
+#: Fig. 16 agreement: poles and fitted rates within this fraction
+POLE_REL_TOL = 0.05
 SOURCES = ("measured", "predicted", "model")
 
 
@@ -282,3 +294,74 @@ def model_targets() -> tuple[tuple[TableIRow, ...], list[Target]]:
             + [_effort_row("model", f_lo, 1 + alpha * c_add, alpha)]
             + _circle_rows("model", circle))
     return table, rows
+
+
+def _sci(x: float, digits: int = 3) -> str:
+    from sinelab.identify.report.recovery import number_text
+
+    return number_text(x, digits)
+
+
+def black_dot_targets(study) -> list[Target]:
+    """Rows of the paper's Fig. 16 from a :class:`~sinelab.identify.recovery.BlackDotStudy`
+    (:func:`sinelab.sweep.workflows.blackdot.black_dot_study`)."""
+    rows = []
+    model = study.settings.get("model", "discrete")
+    for tag, resp in (("low", study.low), ("high", study.high)):
+        alpha = 0.0 if tag == "low" else resp.alpha
+        paper = PAPER_DOMINANT_POLES.get(alpha, complex(math.nan, math.nan))
+        limit = (f"{tag}-gain limit (alpha = {alpha:g}"
+                 + (", delta = 0)" if tag == "high" else ")"))
+        pole, mode = resp.model_pole, resp.mode
+        for what, sym, unit, pv, mv, fv in (
+                ("decay rate", "σ", "1/s", paper.real, pole.real, mode.sigma),
+                ("damped natural frequency", "ω_d", "rad/s", paper.imag, pole.imag,
+                 mode.omega_d)):
+            short = "sigma" if sym == "σ" else "omega"
+            ptext = f"{sym} = {_sci(pv, 2)} {unit}"
+            rows.append(Target(
+                f"fig16-{short}-{tag}-model", f"{what} {sym} of the dominant closed-loop poles, "
+                f"{limit}, {model} model as simulated", ptext, pv, mv, unit, "model",
+                "Fig. 16", _within(mv, pv, rel_tol=POLE_REL_TOL),
+                "within 5 % (the paper gives two digits; the model's parameters are a fit)"))
+            rows.append(Target(
+                f"fig16-{short}-{tag}-measured", f"{what} {sym} fitted to the simulated "
+                f"recovery from the black dot (matrix pencil), {limit}",
+                f"{ptext} (the model's pole: {_sci(mv)})", pv, fv, unit, "measured",
+                "Fig. 16", _within(fv, mv, rel_tol=POLE_REL_TOL),
+                f"within 5 % of the model's dominant pole ({_sci(mv)} {unit}), which the fit "
+                "does not use"))
+    nl = study.nonlinear
+    delta = nl.delta
+    lk = study.likeness
+    t_end = nl.dot_end_s
+    first = lk.time_s < t_end + lk.horizon_s - 1e-12
+    with np.errstate(divide="ignore"):
+        frac = np.clip(1 - delta / np.abs(np.interp(lk.time_s[first], nl.time_s, nl.e)), 0, 1)
+    rows.append(Target(
+        "fig16-start-likeness-measured", "nonlinear drive right after the dot: likeness of its "
+        "local dynamics to the high-gain limit's (1: high-gain, 0: low-gain), mean over the "
+        f"first {lk.horizon_s * 1e3:g} ms", "tends to the α = 10 response for large errors, "
+        "right after the dot", math.nan, study.start_likeness, "1", "measured", "Fig. 16",
+        study.start_likeness >= 0.8,
+        f"agrees when >= 0.8 (the dead zone's gain fraction 1 - delta/|e| there: "
+        f"{float(np.mean(frac)):.2f})"))
+    t_tr, level = study.transition_s, study.transition_level_m
+    when = (f", at {(t_tr - t_end) * 1e3:.2f} ms after the dot, {level / delta:.2f} delta"
+            if math.isfinite(t_tr) else " (none found)")
+    rows.append(Target(
+        "fig16-transition-level-measured", "error |e| of the nonlinear drive where its local "
+        f"dynamics turn from high-gain-like to low-gain-like (likeness falls through 1/2 for "
+        f"the last time{when})", f"a transition toward the low-gain limit as soon as the "
+        f"error is small enough (delta = {delta * 1e9:g} nm)", math.nan, level * 1e9, "nm",
+        "measured", "Fig. 16", math.isfinite(level) and delta <= level <= 3 * delta,
+        f"agrees between delta and 3 delta ({delta * 1e9:g}-{3 * delta * 1e9:g} nm): the dead "
+        "zone's gain alpha (1 - delta/|e|) is half of alpha at |e| = 2 delta"))
+    after = lk.time_s >= t_tr if math.isfinite(t_tr) else np.zeros(len(lk.time_s), bool)
+    late = float(np.nanmean(lk.value[after])) if after.any() else math.nan
+    rows.append(Target(
+        "fig16-late-likeness-measured", "nonlinear drive after the transition: mean likeness "
+        "of its local dynamics to the high-gain limit's (to the end of the record)",
+        "tends to the low-gain limit response once the error is small", math.nan, late, "1",
+        "measured", "Fig. 16", math.isfinite(late) and late <= 0.2, "agrees when <= 0.2"))
+    return rows

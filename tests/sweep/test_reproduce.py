@@ -51,9 +51,12 @@ def test_files_are_written_and_read_back_with_the_projects_readers(small):
     assert len(ds) == DROPOUT_POINTS and all(lv.measured for lv in ds.levels.values())
     assert set(ds.levels) == {"nominal", "low_gain", "high_gain"}
     assert rep.records == tuple(SIMULATIONS)
+    sims = reproduction_simulations()
     for name in rep.records:
         ts = read_simulation(rep.files["timeseries"], name)
-        assert "e" in ts.channels and len(ts) > 1000
+        # the whole record of its config (the black dots: 6 ms, the 40 Hz records: 0.2 s)
+        assert "e" in ts.channels
+        assert len(ts) == round(sims[name].scenario.duration_s * 90_000) >= 540
     assert rep.reused == {"campaign": False, "dropout": False, "timeseries": False}
     stages = [s for s, e in events if e == "finished"]
     assert stages == ["campaign", "dropout", "simulate", "analyse", "done"]
