@@ -5,8 +5,10 @@ whole short simulated sweep, and every campaign, worker and CLI call that builds
 simulated instrument paid it (``scipy.linalg`` alone 0.25 s). These are the
 single-input single-output cases of scipy's algorithms (controller canonical form,
 ``poly`` of the state matrix, the bilinear map of zeros and poles, scipy's "nearest"
-pairing of zeros and poles into second-order sections) and the scaling-and-squaring
-matrix exponential; ``tests/instruments/test_signal_np.py`` checks them against scipy itself.
+pairing of zeros and poles into second-order sections), the scaling-and-squaring
+matrix exponential, the first-order-hold discretisation of ``cont2discrete`` and the Kaiser
+window's ``beta``; ``tests/instruments/test_signal_np.py`` and
+``tests/instruments/test_lti_analog.py`` check them against scipy itself.
 """
 
 from __future__ import annotations
@@ -219,3 +221,33 @@ def expm(a) -> np.ndarray:
     for _ in range(s):
         r = r @ r
     return r
+
+
+def cont2discrete_foh(a, b, c, d: float, dt: float):
+    """First-order-hold (triangle-hold) discretisation of ``x' = A x + b u``, ``y = c x + d u``
+    at step ``dt``: scipy's ``cont2discrete(..., method="foh")`` for one input and one
+    output. Returns ``(Ad, bd, c, dd)`` of ``x[k+1] = Ad x[k] + bd u[k]``, ``y[k] = c x[k] +
+    dd u[k]``, exact for an input that is linear between the samples (Franklin, Powell &
+    Workman, *Digital Control of Dynamic Systems*, §6.3.2)."""
+    a = np.atleast_2d(np.asarray(a, dtype=float))
+    b = np.asarray(b, dtype=float).reshape(-1)
+    c = np.asarray(c, dtype=float).reshape(-1)
+    n = a.shape[0]
+    em = np.zeros((n + 2, n + 2))
+    em[:n, :n] = a * dt
+    em[:n, n] = b * dt
+    em[n, n + 1] = 1.0
+    ms = expm(em)
+    ms11, ms12, ms13 = ms[:n, :n], ms[:n, n], ms[:n, n + 1]
+    return ms11, ms12 - ms13 + ms11 @ ms13, c, float(d) + float(c @ ms13)
+
+
+def kaiser_beta(attenuation_db: float) -> float:
+    """Kaiser's window parameter for a stopband ``attenuation_db`` down (scipy's
+    ``signal.kaiser_beta``)."""
+    a = float(attenuation_db)
+    if a > 50:
+        return 0.1102 * (a - 8.7)
+    if a > 21:
+        return 0.5842 * (a - 21) ** 0.4 + 0.07886 * (a - 21)
+    return 0.0

@@ -141,3 +141,81 @@ def loop_run(n, ops, s,
             dptr[b] += 1
             if dptr[b] == blk_delay[b]:
                 dptr[b] = 0
+
+
+
+
+#: samples per chunk of :func:`lifted_run` (its FIR work arrays)
+LIFTED_CHUNK = 4096
+
+
+@njit(cache=True, nogil=True)
+def lifted_run(phi, gam, ct, beta, s, u_ext, first, lag, y):  # pragma: no cover - compiled
+    """Run a state space whose input enters through FIR filters (a lifted multirate chain).
+
+    With ``w[k] = u_ext[first + k]`` (so ``w[k - i]`` for ``i <= first`` is the history
+    before the block)::
+
+        y[k]   = ct s[k] + sum_i beta[i] w[k - i]
+        s[k+1] = phi s[k] + sum_j gam[j] w[k - lag - j]
+
+    The FIR sums, which do not depend on the state, are formed first for a chunk of
+    :data:`LIFTED_CHUNK` samples (loops over samples innermost, so they vectorise), in
+    the same order for every sample: the result does not depend on how the input is cut
+    into blocks.
+
+    Parameters
+    ----------
+    phi : ndarray, shape (n, n)
+    gam : ndarray, shape (J, n)
+    ct : ndarray, shape (n,)
+    beta : ndarray, shape (I,)
+    s : ndarray, shape (n,)
+        State at the start of the block; overwritten with the state after it.
+    u_ext : ndarray, shape (first + N,)
+        The input history, then the block.
+    first, lag : int
+        ``u_ext`` index of the block's first input; the state's input lag.
+    y : ndarray, shape (N,)
+        Output, written in place.
+    """
+    n = s.shape[0]
+    nj = gam.shape[0]
+    ni = beta.shape[0]
+    total = y.shape[0]
+    chunk = LIFTED_CHUNK
+    fir = np.empty(chunk)
+    force = np.empty((n, chunk))
+    sn = np.empty(n)
+    for k0 in range(0, total, chunk):
+        m = min(chunk, total - k0)
+        b0 = first + k0
+        # (slices, so that the inner loops index from 0 and vectorise)
+        for k in range(m):
+            fir[k] = 0.0
+        for i in range(ni):
+            c = beta[i]
+            seg = u_ext[b0 - i:b0 - i + m]
+            for k in range(m):
+                fir[k] += c * seg[k]
+        for r in range(n):
+            row = force[r]
+            for k in range(m):
+                row[k] = 0.0
+            for j in range(nj):
+                c = gam[j, r]
+                seg = u_ext[b0 - lag - j:b0 - lag - j + m]
+                for k in range(m):
+                    row[k] += c * seg[k]
+        for k in range(m):
+            acc = 0.0
+            for i in range(n):
+                acc += ct[i] * s[i]
+            y[k0 + k] = acc + fir[k]
+            for i in range(n):
+                v = force[i, k]
+                for j in range(n):
+                    v += phi[i, j] * s[j]
+                sn[i] = v
+            for i in range(n):
+                s[i] = sn[i]
