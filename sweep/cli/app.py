@@ -142,7 +142,7 @@ def with_verbosity(command: click.Command) -> click.Command:
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(package_name="sinelab", prog_name="sweep")
+@click.version_option(None, "-V", "--version", package_name="sinelab", prog_name="sweep")
 @click.option("-v", "--verbose", count=True,
               help="Log on stderr: -v INFO, -vv DEBUG (also after the command's name).")
 @click.option("-q", "--quiet", count=True,

@@ -178,26 +178,30 @@ def noise_limited_note(stats) -> str | None:
                      "feature a monotonic sweep's trend did not announce, or max_points "
                      f"reached): {shown}{more}; a finer grid or tighter limits resolve them")
     if stats.noise_limited:
-        lines.append(f"note: {stats.noise_limited} settled point(s) met the settling "
-                     f"tolerance only within their own noise: estimated transient up to "
-                     f"{stats.noise_limited_max:.2g} (relative); diagnostics/transient in "
-                     f"the file has it per point")
+        lines.append(f"note: {stats.noise_limited} settled point(s) are noise-limited: "
+                     f"the transient left in them is below their noise, but the noise is "
+                     f"above settling.tolerance (transient estimated up to "
+                     f"{stats.noise_limited_max:.2g}, relative), so their uncertainty, not "
+                     f"the tolerance, says how good they are; for less, raise the "
+                     f"excitation amplitude or integration.periods (diagnostics/transient "
+                     f"in the file has it per point)")
     return "\n".join(lines) or None
 
 
-def summary_line(d: dict) -> str:
-    """One stored sweep, from its summary (:meth:`sinelab.data.store.Store.summaries`)."""
+def summary_line(d: dict, width: int = 24) -> str:
+    """One stored sweep, from its summary (:meth:`sinelab.data.store.Store.summaries`);
+    the name in a column ``width`` wide (the longest name of a listing)."""
     flagged = f", {d['unsettled']} unsettled" if d["unsettled"] else ""
-    return (f"{d['name']:<24} {d['kind']:<11} {d['status']:<8} {d['points']:>4}/"
+    return (f"{d['name']:<{width}} {d['kind']:<11} {d['status']:<8} {d['points']:>4}/"
             f"{d['points_planned']:<4} points  {d['f_min_hz']:.4g}..{d['f_max_hz']:.4g} Hz  "
             f"responses: {', '.join(d['responses']) or '-'}{flagged}  {d['started_utc']}")
 
 
-def simulation_line(d: dict) -> str:
+def simulation_line(d: dict, width: int = 24) -> str:
     """One stored simulation, from its summary
-    (:func:`sinelab.data.timeseries.simulation_summaries`)."""
+    (:func:`sinelab.data.timeseries.simulation_summaries`); the name ``width`` wide."""
     fired = ", ".join(f"{k} (from {v * 1e3:.4g} ms)" for k, v in d["flags_fired"].items())
-    return (f"{d['name']:<24} {d['kind']:<11} {d['scenario_kind']:<9} {d['duration_s']:.4g} s "
+    return (f"{d['name']:<{width}} {d['kind']:<11} {d['scenario_kind']:<9} {d['duration_s']:.4g} s "
             f"({d['samples']} samples at {d['sample_rate_hz']:g} Hz)  channels: "
             f"{', '.join(d['channels']) or '-'}  flags: {fired or 'none'}  {d['created_utc']}")
 

@@ -181,12 +181,14 @@ def show(file):
                    f"{'yes' if camp['predict'] else 'no'}, updated {camp['updated_utc']}")
     if not rows and not sims and not drops:
         click.echo(f"{file}: no sweeps")
+    # one column for the names, as wide as the longest (at least 24)
+    width = max([24] + [len(d["name"]) for d in (*rows, *sims, *drops)])
     for d in rows:
-        click.echo(summary_line(d))
+        click.echo(summary_line(d, width))
     for d in sims:
-        click.echo(simulation_line(d))
+        click.echo(simulation_line(d, width))
     for d in drops:
-        click.echo(f"{d['name']:<24} {d['kind']:<11} {d['points']:>4} frequencies  "
+        click.echo(f"{d['name']:<{width}} {d['kind']:<11} {d['points']:>4} frequencies  "
                    f"{d['start_hz']:.4g}..{d['stop_hz']:.4g} Hz  variants: "
                    f"{', '.join(d['variants'])} (searched: {', '.join(d['measured']) or '-'})  "
                    f"{d['model_kind']} model  {d['created_utc']}")

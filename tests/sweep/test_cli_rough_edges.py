@@ -180,3 +180,31 @@ def test_the_eta_follows_the_measured_pace_not_the_start_up(capsys):
         assert etas[k - 1].endswith(f"ETA {fmt_s(truth)}"), (k, etas[k - 1], truth)
     assert "done in" in etas[-1] and "ETA" not in etas[-1], etas[-1]
     assert fmt_s(614) == "10 min 14 s" and fmt_s(3725) == "1 h 02 min"
+
+
+def test_version_flag_show_columns_and_the_noise_limited_note(tmp_path):
+    """`sweep -V` is `--version`; `sweep show` aligns its columns for names longer than
+    24 characters (a campaign's); the note on noise-limited points says what they are and
+    what to do about them."""
+    from importlib.metadata import version
+
+    from sinelab.sweep.cli.format import noise_limited_note
+    from sinelab.sweep.scheduler import RunStats
+
+    runner = CliRunner()
+    for flag in ("-V", "--version"):
+        r = runner.invoke(main, [flag])
+        assert r.exit_code == 0 and r.output.strip() == f"sweep, version {version('sinelab')}"
+    cfg = _config(tmp_path)
+    out = tmp_path / "two.h5"
+    long = "a-sweep-name-much-longer-than-twenty-four"
+    text = cfg.read_text()
+    for name, extra in (("dry", []), (long, ["--append"])):
+        cfg.write_text(text.replace('name = "dry"', f'name = "{name}"'))
+        assert runner.invoke(main, ["run", str(cfg), "-o", str(out), "-q", *extra]).exit_code == 0
+    lines = runner.invoke(main, ["show", str(out)]).output.strip().splitlines()
+    assert len(lines) == 2
+    assert len({line.index("measurement") for line in lines}) == 1, lines
+    note = noise_limited_note(RunStats(noise_limited=3, noise_limited_max=2e-4))
+    assert "3 settled point(s) are noise-limited" in note
+    assert "raise the excitation amplitude or integration.periods" in note
