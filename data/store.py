@@ -373,6 +373,17 @@ class Store:
         for col in CAMPAIGN_COUNT_COLUMNS:
             idx.create_dataset(col, data=np.array([r[col] for r in rows], dtype=np.int64))
 
+    def resume_sweep(self, name: str, layout: SweepLayout) -> "SweepWriter":
+        """The writer of a partial sweep, going on after its stored points (``sweep run
+        --resume``); its status stays ``partial`` until the writer finishes it."""
+        g = self.file.get(f"sweeps/{name}")
+        if g is None:
+            raise StoreError(f"{self.path}: no sweep named {name!r} to resume")
+        if str(g.attrs.get("status")) != "partial":
+            raise StoreError(f"{self.path}: sweep {name!r} is {g.attrs.get('status')}, "
+                             "not partial: nothing to resume")
+        return SweepWriter(self, g, layout, resume=True)
+
     def create_sweep(self, name: str, layout: SweepLayout, *, points_planned: int,
                      attrs: Mapping[str, Any]) -> "SweepWriter":
         """Create an empty sweep group (status ``partial``) and return its writer."""
@@ -395,6 +406,43 @@ class Store:
         writer = SweepWriter(self, g, layout, rows=int(points_planned))
         _point_root_default(self.file)
         return writer
+
+
+def stored_points(ds: FRFDataset) -> list[FRFPoint]:
+    """The points of a stored sweep as the engine measured them, in stored (measured)
+    order: what a resumed run hands the engine as ``prior`` (its placement goes on after
+    them). The per-point noise floors and covariances are left out (the placement does
+    not use them)."""
+    flags_known = {"settled", "reason", "transient", "settle_s", "integration_s",
+                   "settle_blocks"}
+    extras = {k: v for k, v in ds.diagnostics.items() if k not in flags_known
+              and v.dtype.kind != "b"}
+    flags = {k: v for k, v in ds.diagnostics.items() if k not in flags_known
+             and v.dtype.kind == "b"}
+    d = ds.diagnostics
+    out = []
+    for k in range(len(ds.frequency_hz)):
+        def row(name, default):
+            return d[name][k] if name in d else default
+        out.append(FRFPoint(
+            index=k, frequency_hz=float(ds.frequency_hz[k]), amplitude=float(ds.amplitude[k]),
+            phasor={c: ch.phasor[k] for c, ch in ds.channels.items()},
+            uncertainty={c: ch.uncertainty[k] for c, ch in ds.channels.items()},
+            dc={c: float(ch.dc[k]) for c, ch in ds.channels.items()},
+            noise_rms={c: float(ch.noise_rms[k]) for c, ch in ds.channels.items()},
+            thd={c: float(ch.thd[k]) for c, ch in ds.channels.items()},
+            snr_db={c: float(ch.snr_db[k]) for c, ch in ds.channels.items()},
+            response={r: complex(rd.value[k]) for r, rd in ds.responses.items()},
+            response_uncertainty={r: float(rd.uncertainty[k]) for r, rd in ds.responses.items()},
+            settled=bool(row("settled", True)), transient=float(row("transient", np.nan)),
+            settle_s=float(row("settle_s", np.nan)),
+            integration_s=float(row("integration_s", np.nan)),
+            settle_blocks=int(row("settle_blocks", 0)),
+            flags={f: bool(v[k]) for f, v in flags.items()},
+            extra={e: (v[k].item() if hasattr(v[k], "item") else v[k])
+                   for e, v in extras.items()},
+            reason=str(row("reason", ""))))
+    return out
 
 
 def _grow(g, name: str, dtype, rows: int, cols=None, units: str | None = None):
@@ -523,7 +571,9 @@ class SweepWriter:
     """Appends points to one sweep group; implements the engine's ``Sink`` for one sweep."""
 
     def __init__(self, store: Store, group, layout: SweepLayout, rows: int = 0,
-                 flush_interval_s: float = 0.25):
+                 flush_interval_s: float = 0.25, resume: bool = False):
+        """``resume``: the group holds a partial sweep of this layout (its datasets
+        exist); the writer goes on after its ``points_written`` rows."""
         self.store = store
         self.flush_interval_s = float(flush_interval_s)
         self._pending: list[FRFPoint] = []
@@ -537,6 +587,12 @@ class SweepWriter:
 
         def add(path, dtype, getter, cols=None, unit=None):
             parent, _, leaf = path.rpartition("/")
+            if resume:
+                if path not in group:
+                    raise StoreError(f"{store.path}: sweep {group.name.split('/')[-1]!r} "
+                                     f"has no {path}: it was measured with another layout")
+                self._ds.append((group[path], getter))
+                return
             pg = group.require_group(parent) if parent else group
             self._ds.append((_grow(pg, leaf, dtype, rows, cols, unit), getter))
 
@@ -583,6 +639,10 @@ class SweepWriter:
             add(f"diagnostics/flags/{fl}", "?", lambda p, fl=fl: bool(p.flags.get(fl, False)))
         for ch in layout.channels:
             group[f"channels/{ch.name}"].attrs["units"] = ch.unit
+        if resume:
+            self.n = int(group.attrs["points_written"])
+            self._capacity = int(group["frequency_hz"].shape[0])
+            return
         _create_axes(group, layout)
         _attach_point_axes(group, [ds for ds, _ in self._ds])
         self.n = 0
@@ -761,13 +821,18 @@ class StoreSink:
         Attributes for every sweep group (config, instrument description).
     """
 
-    def __init__(self, store: Store, layout: SweepLayout, attrs: Mapping[str, Any]):
+    def __init__(self, store: Store, layout: SweepLayout, attrs: Mapping[str, Any],
+                 resuming: Iterable[str] = ()):
         self.store = store
         self.layout = layout
         self.attrs = dict(attrs)
+        self.resuming = set(resuming)   # partial sweeps of the file that go on
         self.writers: dict[str, SweepWriter] = {}
 
     def begin(self, plan) -> None:
+        if plan.name in self.resuming:
+            self.writers[plan.name] = self.store.resume_sweep(plan.name, self.layout)
+            return
         attrs = dict(self.attrs, direction=plan.direction, sample_rate_hz=plan.sample_rate_hz)
         self.writers[plan.name] = self.store.create_sweep(
             plan.name, self.layout, points_planned=len(plan.points), attrs=attrs)

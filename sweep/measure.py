@@ -15,8 +15,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from sinelab.data.errors import StoreError
-from sinelab.data.store import ChannelInfo, Store, StoreSink, SweepLayout, check_new_names
+from sinelab.data.errors import ConfigError, StoreError
+from sinelab.data.store import (ChannelInfo, Store, StoreSink, SweepLayout, check_new_names,
+                                stored_points)
 from sinelab.instruments import open_instrument
 
 from sinelab.sweep.config import SweepConfig
@@ -60,8 +61,38 @@ def sweep_attrs(instrument, cfg: SweepConfig) -> dict[str, Any]:
             "description": cfg.description}
 
 
+def resume_state(cfg: SweepConfig, output) -> tuple[list, dict[str, list], set[str]]:
+    """What ``sweep run --resume`` measures: the plans still to do (a sweep stored complete
+    is skipped, a partial one goes on after its points, one not in the file is measured
+    whole), the stored points of each partial sweep (the engine's ``prior``) and their
+    names. Refuses a file that does not exist, and a stored sweep measured with another
+    config (its ``config_json`` differs)."""
+    output = Path(output)
+    if not output.is_file():
+        raise StoreError(f"--resume: {output} does not exist; run without --resume")
+    todo, prior, partial = [], {}, set()
+    with Store(output, "r") as store:
+        for plan in cfg.plans():
+            attrs = store.sweep_attrs(plan.name, ("status", "config_json", "kind"))
+            if attrs is None:
+                todo.append(plan)
+                continue
+            if attrs.get("kind", "measurement") != "measurement" or json.loads(
+                    attrs.get("config_json", "{}")) != json.loads(cfg.to_json()):
+                raise StoreError(f"--resume: sweep {plan.name!r} in {output} was measured with "
+                                 "another config; resume with the config it was measured "
+                                 "with, or use --force to measure it again")
+            if attrs["status"] == "complete":
+                continue
+            partial.add(plan.name)
+            prior[plan.name] = stored_points(store.read(plan.name))
+            todo.append(plan)
+    return todo, prior, partial
+
+
 def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: bool = False,
-               progress: ProgressFn | None = None, on_start=None) -> RunStats:
+               resume: bool = False, progress: ProgressFn | None = None,
+               on_start=None) -> RunStats:
     """Measure every sweep of ``cfg`` and write it to ``output``.
 
     Parameters
@@ -70,7 +101,9 @@ def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: boo
     output : path
         HDF5 file. A new file is created unless ``append`` (add the sweeps to an existing
         sinelab file) or ``overwrite`` (replace an existing file, once everything else has
-        been validated).
+        been validated) or ``resume`` (continue an interrupted run of the same config: a
+        partial sweep goes on after its stored points, as it would have; complete ones are
+        kept; :func:`resume_state`).
     progress : callable, optional
         Called after every point (see :data:`sinelab.sweep.scheduler.ProgressFn`).
     on_start : callable, optional
@@ -85,14 +118,23 @@ def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: boo
     """
     output = Path(output)
     plans = cfg.plans()
+    prior: dict[str, list] = {}
+    partial: set[str] = set()
+    if resume:
+        if append or overwrite:
+            raise ConfigError("--resume: excludes --append and --force")
+        plans, prior, partial = resume_state(cfg, output)
     with open_instrument(cfg.instrument) as inst:
         check_plans(inst, plans, cfg.responses)
         layout = layout_for(inst, cfg)
         if output.exists() and not output.is_file():
             raise StoreError(f"{output}: exists and is not a file")
-        if output.exists() and not (append or overwrite):
-            raise StoreError(f"{output}: exists; use --append to add sweeps or --force to replace it")
-        if append and output.exists():
+        if output.exists() and not (append or overwrite or resume):
+            raise StoreError(f"{output}: exists; use --append to add sweeps, --resume to "
+                             "continue an interrupted run or --force to replace it")
+        if resume:
+            mode = "a"
+        elif append and output.exists():
             check_new_names(output, [p.name for p in plans])
             mode = "a"
         else:
@@ -102,7 +144,7 @@ def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: boo
         attrs: dict[str, Any] = {**sweep_attrs(inst, cfg),
                                  "config_path": str(cfg.path) if cfg.path else ""}
         with Store(output, mode) as store:
-            sink = StoreSink(store, layout, attrs)
+            sink = StoreSink(store, layout, attrs, resuming=partial)
             if on_start is not None:
                 on_start()
-            return Engine(inst, cfg.responses, progress).run(plans, sink)
+            return Engine(inst, cfg.responses, progress).run(plans, sink, prior=prior)

@@ -22,7 +22,7 @@ from sinelab.sweep.cli.format import (Progress, channel_span, count, fmt_s, nois
 OUTPUT_FLAGS = {"output": "--output", "append": "--append", "overwrite": "--force"}
 
 
-def _measure(cfg, output, *, append=False, force=False, quiet=False):
+def _measure(cfg, output, *, append=False, force=False, resume=False, quiet=False):
     """:func:`sinelab.sweep.measure.run_config` with the progress line; Ctrl-C keeps the
     completed points and exits with status 130."""
     from sinelab.data.errors import SinelabError
@@ -39,8 +39,8 @@ def _measure(cfg, output, *, append=False, force=False, quiet=False):
                        f"({fmt_s(progress.floor_s)} with the excitation at zero)", err=True)
 
     try:
-        stats = run_config(cfg, output, append=append, overwrite=force, progress=progress,
-                           on_start=started)
+        stats = run_config(cfg, output, append=append, overwrite=force, resume=resume,
+                           progress=progress, on_start=started)
         progress.finish()
     except KeyboardInterrupt:
         kept = ""
@@ -50,7 +50,8 @@ def _measure(cfg, output, *, append=False, force=False, quiet=False):
                                  for d in s.summaries())
         except SinelabError:
             pass
-        click.echo(f"\ninterrupted: kept {kept or 'nothing'} in {output}", err=True)
+        click.echo(f"\ninterrupted: kept {kept or 'nothing'} in {output}; continue with "
+                   f"--resume", err=True)
         sys.exit(130)
     return stats
 
@@ -69,16 +70,24 @@ def _write_atomic(output, write, *, parameter: str = "output") -> None:
 @click.option("-o", "--output", required=True, help="HDF5 file to write (.h5).")
 @click.option("--append", is_flag=True, help="Add the sweeps to an existing sinelab file.")
 @click.option("--force", is_flag=True, help="Replace an existing output file.")
+@click.option("--resume", is_flag=True,
+              help="Continue an interrupted run of CONFIG in OUTPUT: a partial sweep goes on "
+                   "after its stored points, complete ones are kept.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
-@parameter_flags(**OUTPUT_FLAGS)
-def run(config, output, append, force, quiet):
+@parameter_flags(**OUTPUT_FLAGS, resume="--resume")
+def run(config, output, append, force, resume, quiet):
     """Measure the sweep(s) of CONFIG (TOML) into OUTPUT (HDF5)."""
     from sinelab.sweep.config import load_config
 
-    if append and force:
-        raise click.UsageError("--append and --force exclude each other")
+    from sinelab.data.errors import ConfigError
+
+    if sum((append, force, resume)) > 1:
+        raise ConfigError("--append, --force and --resume exclude each other: give one")
     cfg = load_config(config)
-    stats = _measure(cfg, output, append=append, force=force, quiet=quiet)
+    stats = _measure(cfg, output, append=append, force=force, resume=resume, quiet=quiet)
+    if resume and not stats.sweeps:
+        click.echo(f"{output}: every sweep of {cfg.name} is complete; nothing to resume")
+        return
     click.echo(f"wrote {', '.join(stats.sweeps)} to {output}: {stats.points} points, "
                f"{stats.unsettled} unsettled, {fmt_s(stats.signal_s)} of excitation in "
                f"{fmt_s(stats.wall_s)}")

@@ -208,3 +208,80 @@ def test_version_flag_show_columns_and_the_noise_limited_note(tmp_path):
     note = noise_limited_note(RunStats(noise_limited=3, noise_limited_max=2e-4))
     assert "3 settled point(s) are noise-limited" in note
     assert "raise the excitation amplitude or integration.periods" in note
+
+
+def _interrupted_run(cfg_path, out, after):
+    """`run_config` of the config, interrupted (a Ctrl-C) after ``after`` points."""
+    from sinelab.sweep.config import load_config
+    from sinelab.sweep.measure import run_config
+
+    def progress(plan, point, k, signal_s):
+        if k == after:
+            raise KeyboardInterrupt
+
+    try:
+        run_config(load_config(cfg_path), out, progress=progress)
+    except KeyboardInterrupt:
+        pass
+
+
+def test_sweep_run_resume_continues_an_interrupted_single_sweep(tmp_path):
+    """`sweep run --resume` after a Ctrl-C at point 4 of 10: the sweep is completed in
+    the same file, its first 4 points kept bit for bit, the other 6 at the plan's
+    frequencies and equal to an uninterrupted run's within what each claims (the settling
+    tolerance of |H| plus 3 standard uncertainties: the resumed points start from rest); a second --resume has nothing to do; a changed
+    config, a missing file and --resume with --force are refused in one line."""
+    from sinelab.data.store import read_sweep
+
+    runner = CliRunner()
+    cfg = _config(tmp_path)
+    whole = tmp_path / "whole.h5"
+    assert runner.invoke(main, ["run", str(cfg), "-o", str(whole), "-q"]).exit_code == 0
+    out = tmp_path / "cut.h5"
+    _interrupted_run(cfg, out, 4)
+    cut = read_sweep(out)
+    assert cut.status == "partial" and len(cut) == 4
+    r = runner.invoke(main, ["run", str(cfg), "-o", str(out), "--resume", "-q"])
+    assert r.exit_code == 0 and "6 points" in r.output, r.output
+    done, ref = read_sweep(out), read_sweep(whole)
+    assert done.status == "complete" and len(done) == 10
+    assert np.array_equal(done.frequency_hz, ref.frequency_hz)
+    assert np.array_equal(done.responses["H"].value[:4], cut.responses["H"].value)
+    from sinelab.sweep.config import load_config
+
+    tol = load_config(cfg).settling.tolerance
+    h, h0 = done.responses["H"], ref.responses["H"]
+    bound = tol * np.abs(h0.value) + 3 * np.hypot(h.uncertainty, h0.uncertainty)
+    assert np.all(np.abs(h.value - h0.value) <= bound), np.abs(h.value - h0.value) / bound
+    again = runner.invoke(main, ["run", str(cfg), "-o", str(out), "--resume"])
+    assert again.exit_code == 0 and "nothing to resume" in again.output, again.output
+    other = _config(tmp_path, den="[1.0, 20.0]")
+    for args, words in (([str(other), "-o", str(out), "--resume"], "another config"),
+                        ([str(cfg), "-o", str(tmp_path / "none.h5"), "--resume"],
+                         "does not exist"),
+                        ([str(cfg), "-o", str(out), "--resume", "--force"], "exclude")):
+        bad = runner.invoke(main, ["run", *args])
+        assert bad.exit_code == 2 and words in bad.output, (args, bad.output)
+        assert len(bad.output.strip().splitlines()) == 1, bad.output
+
+
+def test_sweep_run_resume_of_an_auto_sweep_places_as_it_would_have(tmp_path):
+    """An auto-resolution sweep (resonance-auto.toml) interrupted after 40 points and
+    resumed: complete, its points placed on from the stored ones, so that its count and
+    its peak agree with the uninterrupted sweep's (the count within 5 %, the peak within
+    0.01 dB)."""
+    from sinelab.data.store import read_sweep
+
+    runner = CliRunner()
+    src = shipped_path("examples/resonance-auto.toml")
+    whole = tmp_path / "whole.h5"
+    assert runner.invoke(main, ["run", str(src), "-o", str(whole), "-q"]).exit_code == 0
+    out = tmp_path / "cut.h5"
+    _interrupted_run(src, out, 40)
+    r = runner.invoke(main, ["run", str(src), "-o", str(out), "--resume", "-q"])
+    assert r.exit_code == 0, r.output
+    done, ref = read_sweep(out), read_sweep(whole)
+    assert done.status == "complete"
+    assert abs(len(done) - len(ref)) <= 0.05 * len(ref), (len(done), len(ref))
+    peak = lambda d: float(np.max(d.responses["H"].mag_db))  # noqa: E731
+    assert abs(peak(done) - peak(ref)) <= 0.01, (peak(done), peak(ref))
