@@ -24,7 +24,7 @@ difference there reads as method error rather than model error.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -76,7 +76,8 @@ class Curve:
     Attributes
     ----------
     label : str
-        The variant (campaign sweeps) or the sweep name.
+        The variant (campaign sweeps) or the sweep name: the curve's id in tables and in
+        the figures' element ids.
     measured, predicted : FRFDataset, FRFDataset or None
     comparison : Comparison or None
         ``measured`` against ``predicted`` (None without a prediction).
@@ -92,6 +93,10 @@ class Curve:
         Further predicted curves: a fitted model's responses at the measured points
         (``NAME-fit``, from ``sweep fit --curves``) and the harmonic-balance prediction
         (``NAME-hb``), each with its comparison against ``measured``.
+    legend : str
+        The curve's name in the figures' legends: the parameters that vary between the
+        report's curves, with their units (``1 mN, α = 0``; :func:`curve_labels`), else
+        ``label``.
     """
 
     label: str
@@ -104,6 +109,11 @@ class Curve:
     nonlinearity: Any = None
     source: str = ""
     others: tuple[OtherPrediction, ...] = ()
+    legend: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.legend:
+            object.__setattr__(self, "legend", self.label)
 
     def other(self, kind: str) -> OtherPrediction | None:
         return next((o for o in self.others if o.kind == kind), None)
@@ -313,6 +323,101 @@ def _level_label(ds) -> str:
     return f" (|{channel}| = {target * factor:.3g} {unit})".replace(" )", ")")
 
 
+def _config(ds) -> Mapping[str, Any]:
+    cfg = ds.metadata.get("config")
+    if isinstance(cfg, Mapping):
+        return cfg
+    try:
+        cfg = json.loads(ds.metadata.get("config_json") or "{}")
+    except (TypeError, ValueError):
+        return {}
+    return cfg if isinstance(cfg, Mapping) else {}
+
+
+#: tables of a sweep config whose scalar values name a curve when they vary
+_LABEL_TABLES = ("excitation", "instrument")
+#: keys that never name a curve (the sweep's own name, free text, the signal routing)
+_UNLABELLED = {"name", "description", "excitation.channel", "instrument.kind"}
+
+
+def _flat_parameters(ds) -> dict[str, Any]:
+    """``{"excitation.amplitude": 0.003, "instrument.alpha": 10.0, ...}``: the scalar
+    values of the sweep config's excitation and instrument tables."""
+    cfg = _config(ds)
+    out: dict[str, Any] = {}
+    for table in _LABEL_TABLES:
+        values = cfg.get(table)
+        if not isinstance(values, Mapping):
+            continue
+        for k, v in values.items():
+            key = f"{table}.{k}"
+            if key not in _UNLABELLED and isinstance(v, (bool, int, float, str)):
+                out[key] = v
+    return out
+
+
+def _parameter_units(ds) -> dict[str, str]:
+    """Units of the sweep's parameters: the excitation amplitude's is its channel's; an
+    instrument's parameters' from its parameter file where it has one (the simulated CD
+    drive's)."""
+    cfg = _config(ds)
+    exc = cfg.get("excitation") if isinstance(cfg.get("excitation"), Mapping) else {}
+    channel = str(exc.get("channel", ds.metadata.get("excitation_channel", "")))
+    units = {"excitation.amplitude": ds.channels[channel].unit if channel in ds.channels
+             else ""}
+    inst = cfg.get("instrument") if isinstance(cfg.get("instrument"), Mapping) else {}
+    if inst.get("kind") == "sim:cd-drive":
+        try:
+            from sinelab.instruments.cddrive import load_parameters
+
+            params = load_parameters(inst.get("parameters"))
+        except (ConfigError, OSError, TypeError, ValueError):
+            params = {}
+        units.update({f"instrument.{k}": str(v.get("unit", "")) for k, v in params.items()})
+    return units
+
+
+def _parameter_text(key: str, value, unit: str) -> str:
+    from sinelab.identify.report._drawing import greek, quantity
+
+    text = quantity(value, unit if unit not in ("1", "-") else "")
+    if key == "excitation.amplitude":
+        return text
+    return f"{greek(key.split('.')[-1])} = {text}"
+
+
+def curve_labels(datasets: Sequence) -> list[str]:
+    """A legend label per sweep from the parameters that vary between them, with their
+    units: ``["1 mN, α = 0", "3 mN, α = 0", ...]`` for a campaign over the excitation
+    amplitude and the instrument's ``alpha`` (the excitation amplitude first, then the
+    instrument's parameters in their config's order). A sweep measured up and down adds
+    its direction, a levelled sweep its level. Where no parameter varies (one sweep, or
+    sweeps without a stored config), or two sweeps would get the same label, the sweep's
+    own label (its campaign variant or name; its name where those repeat too) is used."""
+    datasets = list(datasets)
+    params = [_flat_parameters(ds) for ds in datasets]
+    keys = list(dict.fromkeys(k for p in params for k in p))
+    missing = object()
+    varied = [k for k in keys if len({repr(p.get(k, missing)) for p in params}) > 1]
+    varied.sort(key=lambda k: (k != "excitation.amplitude", not k.startswith("excitation."),
+                               keys.index(k)))
+    labels = []
+    for ds, p in zip(datasets, params):
+        if not varied or not p:
+            labels.append(_label(ds))
+            continue
+        units = _parameter_units(ds)
+        text = ", ".join(_parameter_text(k, p[k], units.get(k, "")) for k in varied if k in p)
+        direction = ds.metadata.get("direction", "")
+        if ds.name.endswith(("-up", "-down")) and direction:
+            text += f" ({direction})"
+        labels.append(text + _level_label(ds))
+    for fallback in (_label, lambda ds: ds.name):
+        dup = {x for x in labels if labels.count(x) > 1}
+        labels = [fallback(ds) if x in dup else x for ds, x in zip(datasets, labels)]
+    return labels
+
+
 def _curve(ds, predicted, source: str, *, thd_max: float, bands_hz, others=()) -> Curve:
     comparison = None
     if predicted is not None:
@@ -433,6 +538,8 @@ def build_report(paths: str | Path | Sequence[str | Path], *, title: str | None 
         others = [(kind, sweeps[name + sfx][0]) for sfx, kind in OTHER_SUFFIXES.items()
                   if name + sfx in sweeps]
         curves.append(_curve(ds, pred, src, thd_max=thd_max, bands_hz=bands_hz, others=others))
+    curves = [replace(c, legend=text)
+              for c, text in zip(curves, curve_labels([c.measured for c in curves]))]
     if not curves and not dropouts and not sims:
         raise StoreError(f"{', '.join(map(str, paths))}: no measured sweeps, dropout studies "
                          "or simulations to report")

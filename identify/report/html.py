@@ -91,6 +91,11 @@ def _svg(fig: ReportFigure) -> str:
     return text[text.index("<svg"):]
 
 
+def _caption(f: ReportFigure) -> str:
+    """The figure's caption (how to read it); its title is in the figure."""
+    return f"<figcaption>{html.escape(f.caption)}</figcaption>" if f.caption else ""
+
+
 def _text(report: Report, key: str) -> str:
     t = report.texts.get(key)
     return f'<p class="text">{html.escape(t)}</p>' if t else ""
@@ -129,8 +134,7 @@ def render_html(report: Report, figures: Sequence[ReportFigure]) -> str:
             f'<figure id="fig-{html.escape(f.id)}" data-measured="{f.drawn["measured"]}" '
             f'data-predicted="{f.drawn["predicted"]}" data-fitted="{f.drawn.get("fitted", 0)}" '
             f'data-hb="{f.drawn.get("hb", 0)}">'
-            f'{_svg(f)}<figcaption>'
-            f'{html.escape(f.title)}</figcaption></figure>{_text(report, f.id)}')
+            f'{_svg(f)}{_caption(f)}</figure>{_text(report, f.id)}')
     by_section["overview"].append(table_html(_overview(report)))
     margins = report.margins_table()
     if margins.rows:
