@@ -302,6 +302,8 @@ def assert_identical(a: dict, b: dict) -> None:
 # --------------------------------------------------------------------------------------
 
 N_KILLS = 24
+#: of which at least this many while measuring
+MIN_MEASURE_KILLS = 8
 
 
 def test_sigkill_torture_resumes_exactly_slow(reference, tmp_path):
@@ -333,7 +335,10 @@ def test_sigkill_torture_resumes_exactly_slow(reference, tmp_path):
 
     while stats["kills"] < N_KILLS:
         jobs = 2 if rng.random() < 0.3 else 1
-        mode = rng.choice(["startup", "measure", "rebuild"], p=[0.15, 0.6, 0.25])
+        # measuring kills first: once a run has finished the campaign, nothing is left
+        # to measure, and only start-up and rebuild kills can land
+        weights = [0.1, 0.8, 0.1] if stats["measure"] < MIN_MEASURE_KILLS else [0.15, 0.6, 0.25]
+        mode = rng.choice(["startup", "measure", "rebuild"], p=weights)
         args = ["campaign", camp, "-o", out, "-q", "--jobs", jobs]
         if folder.exists():
             args.append("--resume")
@@ -432,7 +437,7 @@ def test_sigkill_torture_resumes_exactly_slow(reference, tmp_path):
     print(f"\ntorture: {stats}; sweeps restarted mid-way at point {restarted_at}; "
           f"largest relative deviation of a restarted sweep's responses {max_rel:.3g} "
           f"(settling tolerance {SETTLING_TOLERANCE:g}, bound {RESTART_RTOL:g})")
-    assert stats["kills"] == N_KILLS and stats["measure"] >= 8
+    assert stats["kills"] == N_KILLS and stats["measure"] >= MIN_MEASURE_KILLS, stats
     assert stats["rebuild"] >= 2   # kills aimed at a rebuild in flight
     assert stats["in_rebuild_write"] >= 1   # ... and at least one did cut one short
 
