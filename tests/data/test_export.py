@@ -34,37 +34,16 @@ from sinelab.sweep.cli.app import main
 from sinelab.sweep.config import load_config
 from sinelab.sweep.measure import run_config
 
+from configs import lowpass_toml
+
 RTOL = 1e-12
 
 # a noisy low-pass (so uncertainties are not zero) with response names MATLAB refuses or
 # that clash with the file's own variables
-LOWPASS = """
-name = "lowpass"
-[instrument]
-kind = "sim:lti"
-sample_rate_hz = 8000.0
-numerator = [628.3185307179587]
-denominator = [1.0, 628.3185307179587]
-noise_rms = 1e-4
-seed = 3
-[excitation]
-channel = "x"
-amplitude = 1.0
-[frequencies]
-start_hz = 10.0
-stop_hz = 1000.0
-points = 6
-[settling]
-mode = "fixed"
-periods = 20
-[integration]
-periods = 10
-harmonics = 2
-[responses]
-H = "y/x"
+LOWPASS = lowpass_toml(instrument="noise_rms = 1e-4\nseed = 3", responses="""H = "y/x"
 end = "-y/x"
 amplitude = "x/y"
-"""
+""")
 
 CAMPAIGN = """
 name = "levels"

@@ -29,36 +29,15 @@ from sinelab.sweep.campaign.spec import load_campaign
 from sinelab.sweep.config import load_config
 from sinelab.sweep.measure import run_config
 
-xr = pytest.importorskip("xarray")
-pytest.importorskip("h5netcdf")
+from configs import lowpass_toml
+
+import h5netcdf  # noqa: F401  (the engine xarray opens the files with; the test extra has it)
+import xarray as xr
 
 RTOL = 1e-12
 
 #: a 6-point sim:lti sweep (a first-order low-pass), fixed settling: well under a second
-LTI_SWEEP = """
-name = "{name}"
-[instrument]
-kind = "sim:lti"
-sample_rate_hz = 8000.0
-numerator = [628.3185307179587]
-denominator = [1.0, 628.3185307179587]
-[excitation]
-channel = "x"
-amplitude = 1.0
-[frequencies]
-start_hz = 10.0
-stop_hz = 1000.0
-points = 6
-[settling]
-mode = "fixed"
-periods = 20
-[integration]
-periods = 10
-harmonics = 2
-[responses]
-H = "y/x"
-G = "x/y"
-"""
+LTI_SWEEP = lowpass_toml("{name}", responses='H = "y/x"\nG = "x/y"')
 
 #: the NeXus attributes and links this change adds (stripped to make a version-1 file)
 NX_ATTRS = ("NX_class", "default", "signal", "axes", "frequency_hz_indices")

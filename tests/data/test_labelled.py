@@ -30,7 +30,9 @@ from sinelab.sweep.campaign.spec import load_campaign
 from sinelab.sweep.config import load_config
 from sinelab.sweep.measure import run_config
 
-xr = pytest.importorskip("xarray")
+from configs import lowpass_toml
+
+import xarray as xr
 
 RTOL = 1e-12
 
@@ -60,30 +62,7 @@ S = "u/i"
 """
 
 #: a first-order low-pass, 6 points: a few ms a sweep
-LTI_SWEEP = """
-name = "lowpass"
-[instrument]
-kind = "sim:lti"
-sample_rate_hz = 8000.0
-numerator = [628.3185307179587]
-denominator = [1.0, 628.3185307179587]
-[excitation]
-channel = "x"
-amplitude = 1.0
-[frequencies]
-start_hz = 10.0
-stop_hz = 1000.0
-points = 6
-direction = "{direction}"
-[settling]
-mode = "fixed"
-periods = 20
-[integration]
-periods = 10
-harmonics = 2
-[responses]
-H = "y/x"
-"""
+LTI_SWEEP = lowpass_toml(frequencies='direction = "{direction}"')
 
 
 def _campaign(folder: Path, name: str, base: str, base_text: str, body: str,

@@ -205,7 +205,7 @@ def test_linear_gain_is_its_own_describing_function(gain, a):
 
 
 def test_python_control_numeric_describing_function_agrees_to_its_accuracy():
-    control = pytest.importorskip("control")
+    import control
     a = np.linspace(0.8, 6.0, 12)
     for phi, truth in [(deadzone_lambda(2.0, 0.5), deadzone_truth(2.0, 0.5, a)),
                        (lambda x: np.clip(x, -1.0, 1.0),
@@ -228,7 +228,7 @@ def test_python_control_numeric_describing_function_agrees_to_its_accuracy():
 
 
 def test_python_control_closed_forms():
-    control = pytest.importorskip("control")
+    import control
     a = np.array([0.31, 0.5, 1.0, 4.0, 50.0])
     sat = control.saturation_nonlinearity(1.5)
     assert_rel(describing_function(sat, a), [sat.describing_function(v) for v in a])

@@ -26,7 +26,7 @@ from click.testing import CliRunner
 from sinelab.data.store import Store
 from sinelab.sweep.cli.app import main
 
-matplotlib = pytest.importorskip("matplotlib")
+import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 

@@ -28,7 +28,9 @@ from sinelab.identify.stability import crossover, dataset_margins
 
 @pytest.fixture
 def control():
-    return pytest.importorskip("control")
+    import control
+
+    return control
 
 
 def dataset(frequency_hz, responses: dict[str, tuple[str, np.ndarray]], name="sweep"):

@@ -606,7 +606,8 @@ def test_jobs_2_is_bit_identical_to_jobs_1(reference, tmp_path):
 
 @pytest.fixture
 def dask_cluster():
-    distributed = pytest.importorskip("distributed")
+    import distributed
+
     cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                        dashboard_address=None)
     try:
