@@ -13,7 +13,9 @@ its predictions, a plain sweep, a dropout study, a simulation). Every figure is 
 
 from __future__ import annotations
 
+import os
 import re
+import tempfile
 import textwrap
 import warnings
 from dataclasses import replace
@@ -23,6 +25,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from configs import DRIVE_TOML
 from sinelab.data.store import Store
 from sinelab.sweep.cli.app import main
 
@@ -36,35 +39,11 @@ from sinelab.identify.report.figures import (build_figures, close_figures,  # no
                                             describing_function, time_series_overlay)
 from sinelab.identify.report.plots import bode, save_bode  # noqa: E402
 
-FIGS = Path("/tmp/s19figs")
+#: where the rendered figures go, to be looked at: SINELAB_FIGURES=folder, else a
+#: temporary folder of the test session (os.environ read once, at import)
+FIGS = Path(os.environ.get("SINELAB_FIGURES") or tempfile.mkdtemp(prefix="sinelab-figures-"))
 
-DRIVE = """
-name = "drive"
-[instrument]
-kind = "sim:cd-drive"
-alpha = 10.0
-delta = 2e-8
-[excitation]
-channel = "i"
-amplitude = 0.003
-[frequencies]
-start_hz = 20.0
-stop_hz = 3000.0
-points = 12
-[settling]
-mode = "adaptive"
-periods = 10
-tolerance = 1e-4
-max_s = 1.0
-[integration]
-periods = 20
-harmonics = 3
-[responses]
-C = "o/e"
-OL = "-o/u"
-PS = "e/i"
-S = "u/i"
-"""
+DRIVE = DRIVE_TOML
 
 # three low-gain (alpha = 0) sweeps at 1, 3, 9 mN: a linear loop, so they coincide; the
 # 9 mN one loses track (|e| > e_max) at mid frequencies
@@ -127,7 +106,7 @@ def inputs(tmp_path_factory):
     (d / "sim.toml").write_text(sim)
     r = invoke("simulate", d / "sim.toml", "-o", d / "sim.h5")
     assert r.exit_code == 0, r.output
-    FIGS.mkdir(exist_ok=True)
+    FIGS.mkdir(parents=True, exist_ok=True)
     return d
 
 

@@ -14,37 +14,12 @@ import pytest
 from click.testing import CliRunner
 
 from browser import chromium  # noqa: F401  (the fixture: Chromium installed when missing)
+from configs import DRIVE_TOML
 from sinelab.data.store import read_sweep
 from sinelab.identify.stability import dataset_margins, measured_circle_criterion
 from sinelab.sweep.cli.app import main
 
-DRIVE = """
-name = "drive"
-[instrument]
-kind = "sim:cd-drive"
-alpha = 10.0
-delta = 2e-8
-[excitation]
-channel = "i"
-amplitude = 0.003
-[frequencies]
-start_hz = 20.0
-stop_hz = 3000.0
-points = 12
-[settling]
-mode = "adaptive"
-periods = 10
-tolerance = 1e-4
-max_s = 1.0
-[integration]
-periods = 20
-harmonics = 3
-[responses]
-C = "o/e"
-OL = "-o/u"
-PS = "e/i"
-S = "u/i"
-"""
+DRIVE = DRIVE_TOML
 
 CAMPAIGN = """
 name = "small"

@@ -49,3 +49,34 @@ harmonics = 2
 [responses]
 {responses}
 """
+
+
+#: the nominal CD drive (alpha = 10, delta = 20 nm) at 3 mN, 12 points from 20 Hz to 3 kHz,
+#: adaptive settling: the reports' tests' drive sweep
+DRIVE_TOML = """
+name = "drive"
+[instrument]
+kind = "sim:cd-drive"
+alpha = 10.0
+delta = 2e-8
+[excitation]
+channel = "i"
+amplitude = 0.003
+[frequencies]
+start_hz = 20.0
+stop_hz = 3000.0
+points = 12
+[settling]
+mode = "adaptive"
+periods = 10
+tolerance = 1e-4
+max_s = 1.0
+[integration]
+periods = 20
+harmonics = 3
+[responses]
+C = "o/e"
+OL = "-o/u"
+PS = "e/i"
+S = "u/i"
+"""
