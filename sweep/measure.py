@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from sinelab.data.errors import ConfigError, StoreError
 from sinelab.data.store import (ChannelInfo, Store, StoreSink, SweepLayout, check_new_names,
@@ -22,6 +22,7 @@ from sinelab.instruments import open_instrument
 
 from sinelab.sweep.config import SweepConfig
 from sinelab.sweep.level import LEVEL_EXTRA, LEVEL_FLAG
+from sinelab.sweep.observe import ObservedSink
 from sinelab.sweep.resolution import PLACEMENT_EXTRA
 from sinelab.sweep.scheduler import Engine, ProgressFn, RunStats, check_plans
 
@@ -92,7 +93,7 @@ def resume_state(cfg: SweepConfig, output) -> tuple[list, dict[str, list], set[s
 
 def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: bool = False,
                resume: bool = False, progress: ProgressFn | None = None,
-               on_start=None) -> RunStats:
+               on_start=None, observers: Sequence[Any] = ()) -> RunStats:
     """Measure every sweep of ``cfg`` and write it to ``output``.
 
     Parameters
@@ -109,6 +110,12 @@ def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: boo
     on_start : callable, optional
         Called once everything is validated and the file is open, just before the
         instrument plays anything (the CLI says then that the noise floor comes first).
+    observers : sequence, optional
+        Objects that watch the run (the live view, :class:`sinelab.sweep.live.LiveFeed`):
+        ``begin(plan)``, ``point(plan, point)``, ``end(plan, status)`` and, if they have
+        them, ``planned(plans)``, ``describe(plan, layout)`` and ``noise_floor(plan,
+        summary)`` (:mod:`sinelab.sweep.observe`). Each is told after the file has the
+        point; what an observer raises is logged, never raised into the measurement.
 
     Returns
     -------
@@ -145,6 +152,9 @@ def run_config(cfg: SweepConfig, output, *, append: bool = False, overwrite: boo
                                  "config_path": str(cfg.path) if cfg.path else ""}
         with Store(output, mode) as store:
             sink = StoreSink(store, layout, attrs, resuming=partial)
+            if observers:
+                sink = ObservedSink(sink, observers, layout, prior)
+                sink.planned(plans)
             if on_start is not None:
                 on_start()
             return Engine(inst, cfg.responses, progress).run(plans, sink, prior=prior)

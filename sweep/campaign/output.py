@@ -10,7 +10,13 @@ it completes as a fragment (:func:`write_fragment`) that the rebuild copies.
 :func:`read_campaign_index` and :func:`campaign_summary` read a campaign file.
 
 Nothing here opens an instrument to write measured sweeps: the journals' begin records
-hold their layouts and attributes. Predictions (``predict = true``) are computed by the
+hold their layouts and attributes.
+
+The run's observers (the live view; :mod:`sinelab.sweep.observe`) are told here, after
+each rebuild, what the journals held for it: every sweep that began, its new points and
+its end. The rebuild reads the journals of all sweeps whatever the executor (this
+process, pool workers, Dask), so every executor's points reach them, about every
+checkpoint (:data:`sinelab.sweep.campaign.run.CHECKPOINT_S`). Predictions (``predict = true``) are computed by the
 run's predictor, which takes the variant's open (simulated) instrument.
 """
 
@@ -27,6 +33,7 @@ from sinelab.data.store import (PREDICTION_SUFFIX, Store, software_version, utc_
 
 from sinelab.sweep.campaign.journal import JournalFolder, SweepState, journal_dir
 from sinelab.sweep.campaign.spec import Campaign, Variant
+from sinelab.sweep.observe import Observers
 
 __all__ = ["CampaignOutput", "campaign_summary", "fragment_path", "read_campaign_index",
            "rebuild", "write_fragment", "write_sweep"]
@@ -92,9 +99,15 @@ class CampaignOutput:
         ``predictor(instrument, plan, responses)`` with the variant's open instrument;
         ``predictor.extra`` is their diagnostics layout and ``predictor.attrs`` their
         groups' attributes (:class:`sinelab.identify.df.predict.PlanPredictor`).
+    observers : sequence, optional
+        Told after each rebuild what the journals held (see the module docstring):
+        ``planned(plans, groups)`` once (every sweep of the campaign, ``groups`` its
+        variant by sweep name), then per sweep ``describe(plan, layout)`` and
+        ``begin(plan)`` when it began, ``point(plan, point)`` for each new point,
+        ``end(plan, "complete")`` when it is complete.
     """
 
-    def __init__(self, campaign: Campaign, output, predictor=None):
+    def __init__(self, campaign: Campaign, output, predictor=None, observers=()):
         if campaign.predict and predictor is None:
             raise ConfigError(f"campaign {campaign.name!r}: predict = true needs a predictor "
                               "(from Python: predictor=sinelab.identify.df.predict.PlanPredictor())")
@@ -104,6 +117,10 @@ class CampaignOutput:
         self.journals = JournalFolder(journal_dir(output))
         #: the predictions of each variant (by key), computed once: they are deterministic
         self._predictions: dict[str, list] = {}
+        self.observers = Observers(observers)
+        self._seen: list[tuple[Variant, str, SweepState]] = []   # by the last rebuild
+        self._told: dict[str, int] | None = None   # points told per sweep that began
+        self._ended: set[str] = set()
 
     def predictions(self, v: Variant) -> list:
         """The predictor's ``(plan, points)`` of each of the variant's sweeps."""
@@ -154,8 +171,40 @@ class CampaignOutput:
                 if old is not None:
                     old.close()
 
+        self._seen = []
         write_store_atomically(self.output, write, parameter="output")
+        self._tell()
         return total[0]
+
+    def _tell(self) -> None:
+        """Tell the observers what the journals held for the last rebuild."""
+        tell = self.observers.tell
+        if not self.observers:
+            return
+        if self._told is None:
+            self._told = {}
+            plans = [plan for v in self.campaign.variants for plan in v.plans]
+            groups = {plan.name: v.name for v in self.campaign.variants for plan in v.plans}
+            tell("planned", plans, groups)
+        for v, s, st in self._seen:
+            if st.begin is None or s in self._ended:
+                continue
+            plan = next(p for p in v.plans if p.name == s)
+            if s not in self._told:
+                if st.layout is not None:
+                    tell("describe", plan, st.layout)
+                tell("begin", plan)
+                self._told[s] = 0
+            k = self._told[s]
+            if st.n > k:
+                points = st.points if st.points is not None else self.journals.state(s).points
+                for point in points[k:st.n]:
+                    tell("point", plan, point)
+                    self._told[s] += 1   # counted one by one: a Ctrl-C here repeats none
+            if st.complete:
+                tell("end", plan, "complete")
+                self._ended.add(s)
+        self._seen = []
 
     def _write(self, store: Store, old: Store | None, refresh_partial: bool) -> int:
         campaign = self.campaign
@@ -172,6 +221,8 @@ class CampaignOutput:
             all_complete = True
             for s in v.sweep_names():
                 st = self.journals.summary(s)
+                if self.observers:
+                    self._seen.append((v, s, st))
                 begin = st.begin
                 n = st.n
                 all_complete &= st.complete

@@ -99,11 +99,13 @@ class CampaignRun:
     progress : callable, optional
         See :func:`run_campaign`.
     checkpoint_s : float
+    observers : sequence, optional
+        See :func:`run_campaign`.
     """
 
     def __init__(self, campaign: Campaign, output: Path, lock: FolderLock, predictor=None,
                  progress: Callable[[str, Any], None] | None = None,
-                 checkpoint_s: float = CHECKPOINT_S):
+                 checkpoint_s: float = CHECKPOINT_S, observers=()):
         self.campaign = campaign
         self.campaign_name = campaign.name
         self.output = Path(output)
@@ -111,7 +113,7 @@ class CampaignRun:
         self.lock = lock
         self.progress = progress
         self.checkpoint_s = float(checkpoint_s)
-        self.out = CampaignOutput(campaign, output, predictor)
+        self.out = CampaignOutput(campaign, output, predictor, observers)
         self.stats = CampaignStats(sweeps=sum(len(v.sweep_names()) for v in campaign.variants))
         self._last = -float("inf")          # time of the last rebuild
         self._last_s = 0.0                  # its duration
@@ -201,7 +203,8 @@ def _remove_stale_temporaries(out: Path) -> None:
 def run_campaign(campaign: Campaign, output, *, resume: bool = False, overwrite: bool = False,
                  jobs: int = 1, executor: str = "local", scheduler: str | None = None,
                  progress: Callable[[str, Any], None] | None = None,
-                 checkpoint_s: float = CHECKPOINT_S, predictor=None) -> CampaignStats:
+                 checkpoint_s: float = CHECKPOINT_S, predictor=None,
+                 observers=()) -> CampaignStats:
     """Measure every variant of ``campaign`` into ``output`` (see the module docstring).
 
     Parameters
@@ -229,6 +232,17 @@ def run_campaign(campaign: Campaign, output, *, resume: bool = False, overwrite:
         Computes the predictions of a ``predict = true`` campaign (needed then;
         :class:`sinelab.identify.df.predict.PlanPredictor`: this package does not import
         ``identify``).
+    observers : sequence, optional
+        Objects that watch the run (the live view, :class:`sinelab.sweep.live.LiveFeed`;
+        :mod:`sinelab.sweep.observe`), told after each rebuild of the output what the
+        journals hold, whatever the executor
+        (:class:`~sinelab.sweep.campaign.output.CampaignOutput`): every sweep of the
+        campaign first (``planned(plans, groups)``), then each sweep's ``describe``,
+        ``begin``, new points and ``end``. What an observer raises is logged, never
+        raised into the campaign. A live server's thread makes a pool spawn its
+        workers instead of forking them (see
+        :class:`~sinelab.sweep.campaign.executors.PoolExecutor`); the results are the
+        same.
 
     Returns
     -------
@@ -271,6 +285,6 @@ def run_campaign(campaign: Campaign, output, *, resume: bool = False, overwrite:
                 _remove_stale_temporaries(out)
                 journals.write_manifest(campaign)
                 return CampaignRun(campaign, out, lock, predictor, progress,
-                                   checkpoint_s).run(ex)
+                                   checkpoint_s, observers).run(ex)
         finally:
             ex.close()

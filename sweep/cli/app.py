@@ -4,7 +4,8 @@ and the commands registered on it.
 The commands live in modules by verb: :mod:`~sinelab.sweep.cli.measure` (run, plan, demo,
 show, plot, export, simulate, devices), :mod:`~sinelab.sweep.cli.predict` (predict,
 margins, dropout), :mod:`~sinelab.sweep.cli.campaign`, :mod:`~sinelab.sweep.cli.fit`,
-:mod:`~sinelab.sweep.cli.report` (report, reproduce). They print through
+:mod:`~sinelab.sweep.cli.report` (report, reproduce), :mod:`~sinelab.sweep.cli.live`
+(view, and the --live options of run and campaign). They print through
 :mod:`~sinelab.sweep.cli.format` and import nothing of this module.
 
 Every command parses its arguments, calls library functions and prints. A
@@ -45,6 +46,7 @@ import click
 from sinelab.sweep.cli.campaign import campaign
 from sinelab.sweep.cli.fit import fit
 from sinelab.sweep.cli.flags import FLAGS_KEY, flag_message
+from sinelab.sweep.cli.live import view
 from sinelab.sweep.cli.measure import (demo, devices, export, plan, plot, run, show,
                                        simulate_command)
 from sinelab.sweep.cli.predict import dropout_command, margins, predict
@@ -157,7 +159,9 @@ def main(verbose: int, quiet: int) -> None:
     time-domain scenario (sine, shock, black dot) on a simulator; `sweep campaign` many
     sweeps; `sweep report` compares measured with predicted; `sweep reproduce
     heertjes2006` reproduces the reference paper; `sweep fit` fits models to measured
-    FRFs; `sweep devices` lists sound cards and DAQ devices.
+    FRFs; `sweep devices` lists sound cards and DAQ devices; `sweep view` serves an
+    interactive view of measured files in the browser (`sweep run --live` and `sweep
+    campaign --live` show the measurement there as it runs).
 
     Every command takes -v (log INFO on stderr; -vv DEBUG, a line per point) and -q (no
     progress lines; -qq nothing but errors).
@@ -166,7 +170,7 @@ def main(verbose: int, quiet: int) -> None:
 
 
 for _command in (run, plan, show, export, plot, simulate_command, predict, margins,
-                 dropout_command, demo, devices, campaign, fit, report, reproduce):
+                 dropout_command, demo, devices, campaign, fit, report, reproduce, view):
     main.add_command(with_verbosity(_command))
 
 

@@ -14,6 +14,7 @@ import click
 
 from sinelab.sweep.cli.flags import parameter_flags
 from sinelab.sweep.cli.format import fmt_s
+from sinelab.sweep.cli.live import live_options
 
 
 @click.command()
@@ -26,10 +27,12 @@ from sinelab.sweep.cli.format import fmt_s
 @click.option("--executor", type=click.Choice(["local", "dask"]), default="local", show_default=True)
 @click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
+@live_options
 @parameter_flags(output="--output", resume="--resume", overwrite="--force", jobs="--jobs",
                  executor="--executor", scheduler="--scheduler")
-def campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet):
-    """Measure every variant of CAMPAIGN (TOML) into one HDF5 file; crash-proof, resumable."""
+def campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet, live):
+    """Measure every variant of CAMPAIGN (TOML) into one HDF5 file; crash-proof, resumable;
+    with --live, watch it in a browser (every sweep, and which are running)."""
     from sinelab.data.errors import ConfigError
     from sinelab.sweep.threads import one_blas_thread
 
@@ -40,10 +43,12 @@ def campaign(campaign_file, output, resume, force, jobs, executor, scheduler, qu
     if executor == "dask" and not scheduler:
         raise ConfigError("--executor dask needs --scheduler ADDRESS (a running Dask scheduler)")
     with one_blas_thread():
-        _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet)
+        _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet,
+                  live)
 
 
-def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet):
+def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, quiet,
+              live=None):
     try:
         from sinelab.sweep.campaign.journal import journal_dir
         from sinelab.sweep.campaign.run import run_campaign
@@ -53,6 +58,39 @@ def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, q
     except KeyboardInterrupt:   # while importing and validating: nothing written yet
         click.echo("\ninterrupted before measuring: nothing written", err=True)
         sys.exit(130)
+    feed = server = None
+    if live is not None:
+        from sinelab.sweep.cli.live import start_live
+
+        feed, server = start_live(f"campaign {camp.name}", *live)
+    try:
+        _run(camp, output, resume, force, jobs, executor, scheduler, quiet, feed,
+             journal_dir, run_campaign)
+    finally:
+        if server is not None:
+            from sinelab.sweep.cli.live import stop_live
+
+            stop_live(server)
+
+
+def _live_line(feed, camp, state) -> None:
+    """The campaign's progress for the live page: the points the output holds of those
+    planned, and an ETA at the pace since the first points were saved."""
+    done, total = feed.counts()
+    now = time.perf_counter()
+    if state.get("first") is None and done > 0:
+        state["first"] = (now, done)
+    eta = "estimating"
+    if state.get("first") is not None:
+        t0, d0 = state["first"]
+        if done > d0 and now > t0:
+            eta = fmt_s((total - done) * (now - t0) / (done - d0))
+    feed.progress(f"{camp.name}: {state['done']}/{len(camp.variants)} variants done, "
+                  f"{state['saved']} points saved", eta=eta)
+
+
+def _run(camp, output, resume, force, jobs, executor, scheduler, quiet, feed, journal_dir,
+         run_campaign):
     total = sum(len(v.sweep_names()) for v in camp.variants)
     state = {"done": 0, "last": 0.0, "saved": 0}
     tty = sys.stderr.isatty()
@@ -60,11 +98,14 @@ def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, q
     def progress(event, info):
         if event == "saved":
             state["saved"] = info
+        elif event == "sweep-done":
+            state["done"] += 1
+        if feed is not None and event in ("saved", "sweep-done"):
+            _live_line(feed, camp, state)
         if quiet:
             return
         now = time.perf_counter()
         if event == "sweep-done":
-            state["done"] += 1
             click.echo(("\r" if tty else "") + f"{camp.name}: variant {info} done "
                        f"({state['done']}/{len(camp.variants)} variants, {total} sweeps)"
                        .ljust(100), err=True)
@@ -91,10 +132,18 @@ def _campaign(campaign_file, output, resume, force, jobs, executor, scheduler, q
             predictor = PlanPredictor()
         stats = run_campaign(camp, output, resume=resume, overwrite=force, jobs=jobs,
                              executor=executor, scheduler=scheduler, progress=progress,
-                             predictor=predictor)
+                             predictor=predictor, observers=[feed] if feed is not None else ())
     except KeyboardInterrupt:
+        if feed is not None:
+            feed.finish("interrupted", f"Ctrl-C; {state['saved']} points kept in {output}")
         click.echo(f"\ninterrupted: every finished point is kept ({state['saved']} in {output}, "
                    f"all in {journal_dir(output).name}); continue with --resume", err=True)
         sys.exit(130)
+    except BaseException as exc:
+        if feed is not None:
+            feed.finish("failed", (str(exc).splitlines() or [type(exc).__name__])[0])
+        raise
+    if feed is not None:
+        feed.finish("finished", f"{stats.points} points in {output}")
     click.echo(f"wrote campaign {camp.name} to {output}: {stats.measured} variants measured, "
                f"{stats.skipped} already complete, {stats.points} points, {fmt_s(stats.wall_s)}")

@@ -8,6 +8,7 @@ objects they format come from the library at run time).
 
 from __future__ import annotations
 
+import logging
 import re
 import sys
 import time
@@ -39,7 +40,9 @@ class Progress:
 
     Called as the ``progress`` of :func:`sinelab.sweep.measure.run_config`
     (``progress(plan, point, k, signal_s)``), on stderr; ``quiet`` counts without printing.
-    Call :meth:`finish` when the run is over (it ends the line).
+    Call :meth:`finish` when the run is over (it ends the line). ``on_line(line, eta)``,
+    if given, gets every point's line and its ETA text (the live view shows them; also
+    when ``quiet``); :attr:`line` and :attr:`eta` keep the last.
 
     The ETA is the planned excitation still to come at the pace measured since the first
     point (:meth:`remaining_s`): "estimating" until a second point is measured.
@@ -53,8 +56,10 @@ class Progress:
     within the limits).
     """
 
-    def __init__(self, plans, quiet: bool = False, clock=time.perf_counter):
+    def __init__(self, plans, quiet: bool = False, clock=time.perf_counter, on_line=None):
         self.quiet = quiet
+        self.on_line = on_line
+        self.eta = ""
         self.clock = clock
         self.total = sum(len(p.points) for p in plans)
         self.auto = any(p.resolution.auto for p in plans)
@@ -100,7 +105,7 @@ class Progress:
         now = self.clock()
         if self.first is None:
             self.first = (now, float(signal_s), self.est_done)
-        if self.quiet:
+        if self.quiet and self.on_line is None:
             return
         elapsed = now - self.t0
 
@@ -131,7 +136,15 @@ class Progress:
         if final:
             line = (f"{plan.name}: {count}  {point.frequency_hz:10.4g} Hz  done in "
                     f"{fmt_s(elapsed)}")
-        self.line = line
+            eta = ""
+        self.line, self.eta = line, eta
+        if self.on_line is not None:
+            try:
+                self.on_line(line, eta)
+            except Exception:   # the live view's business, never the measurement's
+                logging.getLogger(__name__).debug("progress: on_line failed", exc_info=True)
+        if self.quiet:
+            return
         if self.tty:
             click.echo("\r" + line.ljust(100), nl=final, err=True)
             self.shown = final

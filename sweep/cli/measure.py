@@ -17,31 +17,46 @@ import click
 from sinelab.sweep.cli.flags import parameter_flags
 from sinelab.sweep.cli.format import (Progress, channel_span, count, fmt_s, noise_limited_note,
                                       simulation_line, summary_line)
+from sinelab.sweep.cli.live import live_options
 
 #: the library parameters these commands pass from their flags (see sinelab.sweep.cli.flags)
 OUTPUT_FLAGS = {"output": "--output", "append": "--append", "overwrite": "--force"}
 
 
-def _measure(cfg, output, *, append=False, force=False, resume=False, quiet=False):
+def _measure(cfg, output, *, append=False, force=False, resume=False, quiet=False,
+             live=None):
     """:func:`sinelab.sweep.measure.run_config` with the progress line; Ctrl-C keeps the
-    completed points and exits with status 130."""
+    completed points and exits with status 130. ``live=(host, port)``: the live view
+    (:mod:`sinelab.sweep.cli.live`) serves the run while it lasts, started before
+    anything is measured and closed however the run ends."""
     from sinelab.data.errors import SinelabError
     from sinelab.data.store import Store
 
     from sinelab.sweep.measure import run_config
 
     plans = cfg.plans()
-    progress = Progress(plans, quiet)
+    feed = server = None
+    if live is not None:
+        from sinelab.sweep.cli.live import start_live
+
+        feed, server = start_live(cfg.name, *live)
+    progress = Progress(plans, quiet, on_line=feed.progress if feed is not None else None)
 
     def started():
+        floor = (f"{cfg.name}: recording the noise floor first "
+                 f"({fmt_s(progress.floor_s)} with the excitation at zero)")
+        if progress.floor_s and feed is not None:
+            feed.progress(floor)
         if progress.floor_s and not quiet:
-            click.echo(f"{cfg.name}: recording the noise floor first "
-                       f"({fmt_s(progress.floor_s)} with the excitation at zero)", err=True)
+            click.echo(floor, err=True)
 
     try:
         stats = run_config(cfg, output, append=append, overwrite=force, resume=resume,
-                           progress=progress, on_start=started)
+                           progress=progress, on_start=started,
+                           observers=[feed] if feed is not None else ())
         progress.finish()
+        if feed is not None:
+            feed.finish("finished", f"{stats.points} points in {output}")
     except KeyboardInterrupt:
         kept = ""
         try:
@@ -50,10 +65,34 @@ def _measure(cfg, output, *, append=False, force=False, resume=False, quiet=Fals
                                  for d in s.summaries())
         except SinelabError:
             pass
+        if feed is not None:
+            _catch_up(feed, output)
+            feed.finish("interrupted", f"Ctrl-C; kept {kept or 'nothing'} in {output}")
         click.echo(f"\ninterrupted: kept {kept or 'nothing'} in {output}; continue with "
                    f"--resume", err=True)
         sys.exit(130)
+    except BaseException as exc:
+        if feed is not None:
+            _catch_up(feed, output)
+            feed.finish("failed", (str(exc).splitlines() or [type(exc).__name__])[0])
+        raise
+    finally:
+        if server is not None:
+            from sinelab.sweep.cli.live import stop_live
+
+            stop_live(server)
     return stats
+
+
+def _catch_up(feed, output) -> None:
+    """The live page shows what the file holds after an interrupted run (the point a
+    Ctrl-C caught between the store and the page; :meth:`LiveFeed.catch_up`)."""
+    from sinelab.data.errors import SinelabError
+
+    try:
+        feed.catch_up(output)
+    except (SinelabError, OSError, KeyError, ValueError):
+        pass
 
 
 def _write_atomic(output, write, *, parameter: str = "output") -> None:
@@ -74,9 +113,11 @@ def _write_atomic(output, write, *, parameter: str = "output") -> None:
               help="Continue an interrupted run of CONFIG in OUTPUT: a partial sweep goes on "
                    "after its stored points, complete ones are kept.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress output.")
+@live_options
 @parameter_flags(**OUTPUT_FLAGS, resume="--resume")
-def run(config, output, append, force, resume, quiet):
-    """Measure the sweep(s) of CONFIG (TOML) into OUTPUT (HDF5)."""
+def run(config, output, append, force, resume, quiet, live):
+    """Measure the sweep(s) of CONFIG (TOML) into OUTPUT (HDF5); with --live, watch it in a
+    browser (a local page whose URL is printed)."""
     from sinelab.sweep.config import load_config
 
     from sinelab.data.errors import ConfigError
@@ -84,7 +125,8 @@ def run(config, output, append, force, resume, quiet):
     if sum((append, force, resume)) > 1:
         raise ConfigError("--append, --force and --resume exclude each other: give one")
     cfg = load_config(config)
-    stats = _measure(cfg, output, append=append, force=force, resume=resume, quiet=quiet)
+    stats = _measure(cfg, output, append=append, force=force, resume=resume, quiet=quiet,
+                     live=live)
     if resume and not stats.sweeps:
         click.echo(f"{output}: every sweep of {cfg.name} is complete; nothing to resume")
         return
