@@ -609,7 +609,7 @@ def dask_cluster():
     import distributed
 
     cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                       dashboard_address=None)
+                                       dashboard_address=":0")  # any free port (None means 8787)
     try:
         yield cluster
     finally:
