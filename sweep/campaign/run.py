@@ -153,8 +153,10 @@ class CampaignRun:
             return
         ts = time.perf_counter()
         # running sweeps are refreshed every PARTIAL_EVERY checkpoints' time, and by the
-        # first and last rebuilds
-        partial = force or ts - self._last_partial >= PARTIAL_EVERY * self.interval()
+        # first and last rebuilds; at every checkpoint when someone watches (the live
+        # view learns of a running sweep's points only from a refresh)
+        partial = (force or bool(self.out.observers)
+                   or ts - self._last_partial >= PARTIAL_EVERY * self.interval())
         n = self.out.rebuild(refresh_partial=partial)
         self.stats.rebuilds += 1
         self._last = time.perf_counter()

@@ -49,7 +49,7 @@ _TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=
           ".png": "image/png", ".svg": "image/svg+xml"}
 
 #: a page that polled within this many seconds is waited for by :meth:`LiveServer.close`
-_ACTIVE_S = 2.0
+_ACTIVE_S = 5.0   # s: a page that polled this recently is still watching
 
 
 def check_port(port) -> int:
@@ -238,10 +238,11 @@ class LiveServer:
             active = time.monotonic() - self._last_poll < _ACTIVE_S
             return active and self._served_seq < self.feed.seq
 
-    def close(self, linger_s: float = 1.0) -> None:
-        """Shut the server down. A page that polled in the last two seconds is given up
-        to ``linger_s`` seconds to fetch the last changes (the run's end) first. Safe to
-        call twice."""
+    def close(self, linger_s: float = 5.0) -> None:
+        """Shut the server down. A page that polled in the last ``_ACTIVE_S`` seconds is
+        given up to ``linger_s`` seconds to fetch the last changes (the run's end) first
+        (a loaded machine can hold a browser's poll back by a second or more); with no
+        page watching it closes at once. Safe to call twice."""
         if self._closed:
             return
         self._closed = True

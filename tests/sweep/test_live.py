@@ -322,6 +322,7 @@ def live_run(browser, tmp_path_factory):
         server.close()
     assert not error, error
     yield {"page": page, "samples": samples, "clock": clock, "out": out,
+           "drawn": page.page.evaluate("window.sinelabDrawn"),
            "ds": read_sweep(out), "port": server.port, "folder": folder}
     page.close()
 
@@ -348,9 +349,12 @@ def test_progress_grows_to_n_of_n(live_run):
 def test_each_point_shows_within_a_second(live_run):
     stored = live_run["clock"].times
     assert len(stored) == len(live_run["ds"])
+    # the page's own record of when it drew (window.sinelabDrawn, epoch seconds on this
+    # machine's clock, as the stored times): the test's sampling does not delay it
+    drawn = [(t, n) for t, name, n in live_run["drawn"] if name == "PS"]
     late = []
     for k, t in enumerate(stored, start=1):
-        shown = next(ts for ts, s in live_run["samples"] if s["drawn"] >= k)
+        shown = next(ts for ts, n in drawn if n >= k)
         late.append(shown - t)
     # the second for (nearly) every point; a loaded 2-core machine that runs the
     # sweep, the browser and this test may hold one back a little longer, never for long
@@ -673,7 +677,7 @@ name = "high"
 
 
 def test_campaign_live_with_jobs_2_shows_every_sweep(browser, tmp_path):
-    write(tmp_path, "drive.toml", DRIVE.format(points=40))
+    write(tmp_path, "drive.toml", DRIVE.format(points=100))
     camp = write(tmp_path, "camp.toml", CAMPAIGN)
     out = tmp_path / "camp.h5"
     proc = subprocess.Popen(sweep_cli("campaign", camp, "-o", out, "--jobs", "2", "--live",
@@ -707,8 +711,8 @@ def test_campaign_live_with_jobs_2_shows_every_sweep(browser, tmp_path):
         np.testing.assert_array_equal(t["x"], ds.frequency_hz)
         np.testing.assert_allclose(t["y"], ds.responses["PS"].mag_db, rtol=0, atol=1e-9)
         total += len(ds)
-    assert total == 120
-    assert page.inner_text("#progress-count") == "120/120 points"
+    assert total == 300
+    assert page.inner_text("#progress-count") == "300/300 points"
     statuses = page.evaluate("[...document.querySelectorAll('#sweeps td.status')].map("
                              "(e) => e.textContent)")
     assert statuses == ["complete"] * 3

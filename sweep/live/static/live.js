@@ -10,6 +10,7 @@
 
 (function () {
   const POLL_MS = 250;          // a point shows within a second
+  const DRAWN = (window.sinelabDrawn = []);   // [time_s, response, points drawn] per draw
   const RETRY_MS = 1000;
   const MAX_RETRIES = 5;        // then the page stays as it is: disconnected
   const BAND_K = 2;             // the band: |R| -+ 2 u_c, u_c = u / sqrt 2 (one component)
@@ -507,8 +508,20 @@
     renderHead();
     for (const name of dirty) {
       const entry = S.responses.get(name);
-      if (entry) draw(entry);
+      if (entry) {
+        draw(entry);
+        // when each response's points were drawn (epoch seconds, points on its magnitude
+        // plot): what the page itself can say about its latency (the tests read it)
+        DRAWN.push([Date.now() / 1000, name, drawnPoints(name)]);
+      }
     }
+  }
+
+  function drawnPoints(name) {
+    const gd = document.getElementById(`bode-${name}`);
+    if (!gd || !gd.data) return 0;
+    return gd.data.filter((t) => t.meta && t.meta.kind === "mag")
+      .reduce((n, t) => n + t.x.length, 0);
   }
 
   // -- polling ----------------------------------------------------------------------------
