@@ -86,13 +86,18 @@ def _measure(cfg, output, *, append=False, force=False, resume=False, quiet=Fals
 
 def _catch_up(feed, output) -> None:
     """The live page shows what the file holds after an interrupted run (the point a
-    Ctrl-C caught between the store and the page; :meth:`LiveFeed.catch_up`)."""
+    Ctrl-C caught between the store and the page; :meth:`LiveFeed.catch_up`). The file
+    is what counts: a file the page cannot read back (interrupted before it had a sweep)
+    leaves the page as it was, and the log says why."""
+    import logging
+
     from sinelab.data.errors import SinelabError
 
     try:
         feed.catch_up(output)
-    except (SinelabError, OSError, KeyError, ValueError):
-        pass
+    except (SinelabError, OSError, KeyError, ValueError) as exc:
+        logging.getLogger(__name__).info("live view: %s not read back after the "
+                                         "interruption (%s)", output, exc)
 
 
 def _write_atomic(output, write, *, parameter: str = "output") -> None:
